@@ -1,6 +1,6 @@
 # The paper's experimental dual-stage set-up (Section 5, Fig. 12): two BLDC ball-screw stages, the
 # top one mimicking a fine actuator by a five times higher closed-loop bandwidth.
-# Identified plant (ERRATA: the unit of c is V/(m/s)):  H_i·ÿ + c_i·ẏ = u − C_fi
+# Identified plant (docs/paper-notes.md: the unit of c is V/(m/s)):  H_i·ÿ + c_i·ẏ = u − C_fi
 #   bottom (coarse): H1 = 0.2020 V/(m/s²), c1 = 2.25 V/(m/s), C_f1 = 0.11 V (+) / 0.13 V (−)
 #   top (fine):      H2 = 0.1665 V/(m/s²), c2 = 1.35 V/(m/s), C_f2 = 0.09 V (+) / 0.29 V (−)
 #   RPC/PO filter:   Q(z) = 0.1/(1 − 0.9 z⁻¹) on both stages

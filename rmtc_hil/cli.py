@@ -1,4 +1,4 @@
-"""The ``rmtc-hil`` command line (names fixed by shared/interface.md).
+"""The ``rmtc-hil`` command line (its command and flag names are a stable interface that users script against).
 
 Each command's implementation lives in ``rmtc_hil.app.<module>`` as ``run(args) -> int`` and is
 imported lazily, so ``rmtc-hil trajectory`` does not pay for importing rerun or python-can.

@@ -18,8 +18,9 @@ from rmtc_hil.core.controllers import (
     ptos_continuous_set,
     ptos_h1,
     ptos_h2,
+    q_text,
 )
-from rmtc_hil.core.filters import FirstOrderFilter, VelocityFilter
+from rmtc_hil.core.filters import FirstOrderFilter, SecondOrderFilter, VelocityFilter
 from rmtc_hil.core.plant import MassDamperPlant, StageParams, zoh_model
 
 T = 1e-3
@@ -52,6 +53,43 @@ def test_q_filter_step_response_and_dc_gain() -> None:
         FirstOrderFilter(0.1, 1.0)
 
 
+def test_second_order_q_dc_gain_and_lag() -> None:
+    """lead: unity DC gain and no DC lag (a ramp is followed with zero steady-state error, where the
+    first-order Q lags it by p/(1−p) samples); plain: unity DC gain, twice the first-order lag."""
+    p = 0.9
+    lead, plain, first = SecondOrderFilter.lead(1.0, p), SecondOrderFilter.plain(1.0, p), FirstOrderFilter(1 - p, p)
+    assert lead.dc_gain == pytest.approx(1.0) and plain.dc_gain == pytest.approx(1.0)
+    assert (lead.n0, lead.n1) == pytest.approx(((1 - p) * (1 + p), -2 * p * (1 - p)))
+    for k in range(2000):
+        ramp = 0.01 * k
+        yl, yp, yf = lead.step(ramp), plain.step(ramp), first.step(ramp)
+    assert ramp - yl == pytest.approx(0.0, abs=1e-9)
+    assert ramp - yf == pytest.approx(0.01 * p / (1 - p), rel=1e-9)
+    assert ramp - yp == pytest.approx(0.01 * 2 * p / (1 - p), rel=1e-9)
+    # reset to a value: at rest there (a constant input value/dc_gain keeps it)
+    q = SecondOrderFilter.lead(2.0, 0.8)
+    q.reset(0.6)
+    assert q.step(0.3) == pytest.approx(0.6, rel=1e-12)
+    with pytest.raises(ValueError, match="p:"):
+        SecondOrderFilter.plain(1.0, 1.0)
+
+
+def test_q_order_selects_the_observer_filters() -> None:
+    g2 = ControllerGains(q_gain=0.1, q_pole=0.9, q_order=2)
+    c = make_controller(ControllerKind.RMTC, a=10.0, b=5.0, period_s=T, gains=g2)
+    comp = c.compensator  # type: ignore[union-attr]
+    assert isinstance(comp.q_b, SecondOrderFilter) and comp.q_b.n1 < 0.0
+    assert isinstance(comp.q_f, SecondOrderFilter) and comp.q_f.n1 == 0.0
+    assert comp.q_b.dc_gain == pytest.approx(1.0) and comp.q_f.dc_gain == pytest.approx(1.0)
+    c1 = make_controller(ControllerKind.RMTC, a=10.0, b=5.0, period_s=T)
+    assert isinstance(c1.compensator.q_b, FirstOrderFilter)  # type: ignore[union-attr]
+    assert q_text(0.15, 0.85) == "Q = 0.150/(1 − 0.850 z⁻¹)"
+    assert q_text(0.1, 0.9, 2) == "Q_B = (0.190 − 0.180 z⁻¹)/(1 − 0.900 z⁻¹)², Q_F = 0.0100/(1 − 0.900 z⁻¹)²"
+    for bad in (0, 3, True, 1.5):
+        with pytest.raises(ValueError, match=r"^q_order: must be 1 or 2"):
+            ControllerGains(q_order=bad)  # type: ignore[arg-type]
+
+
 def test_gains_defaults_and_validation() -> None:
     g = ControllerGains()
     assert g.k_p == pytest.approx(8100.0)
@@ -77,12 +115,13 @@ def test_nominal_model_pseudo_inverse() -> None:
     assert m.equivalent_input(x[0], x[1], x_prev[0], x_prev[1]) == pytest.approx(0.7, rel=1e-9)
 
 
+@pytest.mark.parametrize("q_order", [1, 2])
 @pytest.mark.parametrize("kind", [ControllerKind.RMTC, ControllerKind.PD_PO, ControllerKind.RMTC_FF])
-def test_matched_step_disturbance_cancelled_exactly(kind: ControllerKind) -> None:
+def test_matched_step_disturbance_cancelled_exactly(kind: ControllerKind, q_order: int) -> None:
     """Regulation at rest on the nominal plant with a constant matched input disturbance p and no
-    noise: ψ̂ → p and the error → 0 (to rounding)."""
+    noise: ψ̂ → p and the error → 0 (to rounding), with either Q."""
     a, b, p = 10.0, 5.0, 0.3
-    ctrl = make_controller(kind, a=a, b=b, period_s=T)
+    ctrl = make_controller(kind, a=a, b=b, period_s=T, gains=ControllerGains(q_order=q_order))
     plant = MassDamperPlant(StageParams(a, b))
     ctrl.reset(0.0)
     ref = ReferenceSample(0.0, 0.0, 0.0, 0.0, 0.0)

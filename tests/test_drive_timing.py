@@ -18,6 +18,8 @@ from rmtc_hil.core.design import (
     MIN_GAIN_MARGIN_DB,
     MIN_PHASE_MARGIN_DEG,
     NOISE_FRACTION,
+    _acceptable,
+    _stage,
     design_dual,
     design_single,
 )
@@ -330,22 +332,34 @@ def test_rmtc_ff_at_two_periods_and_on_odrive(case: int, tm: DriveTiming) -> Non
     _no_limit_cycle(ss)
 
 
-@pytest.mark.parametrize("case", [1, 2, 3])
+@pytest.mark.parametrize("case", [1, 2, 3, 4])
 def test_the_papers_law_made_delay_aware_settles(case: int) -> None:
+    """rmtc (the paper's law, no feed-forward) at one period, rule gains: every seed settles in ±10 µm,
+    case 4's 0.2 V at 40 rad/s included (the rule's second-order Q: measured 1.053–1.056 t_f)."""
     worst, ss = _worst(_single(case, ControllerKind.RMTC, CIA))
-    assert worst is not None and worst <= 1.15, worst
+    assert worst is not None and worst <= 1.10, worst
     _no_limit_cycle(ss)
 
 
-def test_the_papers_law_case4_stays_bounded() -> None:
-    """Case 4 (0.2 V at 40 rad/s) with the paper's law (no feed-forward) under one period of delay:
-    the residual of the disturbance is 10–14 µm, at the ±10 µm band (docs/drive-timing.md); bounded,
-    no limit cycle."""
-    _, ss = _worst(_single(4, ControllerKind.RMTC, CIA))
-    assert ss["final_error_m"].max <= 15e-6
-    for r in ss.results:
-        e = np.abs(r.series["y"] - 0.1)
-        assert e[-1000:].max() <= 16e-6
+def test_the_second_order_q_is_what_settles_case4() -> None:
+    """The rule picks q_order 2 for rmtc at one period: with the paper's first-order Q the best
+    bandwidth that keeps the margins is 215 rad/s, and there case 4 leaves 10–12 µm (seeds that never
+    settle)."""
+    d = design_single(ControllerKind.RMTC, 10.0, 5.0, T, CIA)
+    assert d.coarse_gains.q_order == 2 and d.coarse.omega_rad_s == pytest.approx(300.0)
+
+    def gains(omega: float, order: int) -> dict[str, Any]:
+        st = _stage(omega, 10.0, 5.0, T, 0.3, 1e-6, order)
+        return {"k_p": st.k_p, "k_d": st.k_d, "q_gain": st.q_gain, "q_pole": st.q_pole, "q_order": order}
+
+    best1 = next(om for om in (300.0 * 0.92**j for j in range(20))
+                 if _acceptable(analyse(_law(ControllerKind.RMTC, CIA, **gains(om, 1)), [PAPER], CIA)))
+    assert best1 == pytest.approx(300.0 * 0.92**4)  # 215 rad/s
+    sc = sim.paper_case(4, ControllerKind.RMTC, gains=ControllerGains(**gains(best1, 1)),
+                        settings=sim.SimSettings(duration_s=2.8, timing=CIA))
+    worst1, ss1 = _worst(sc)
+    residual = max(float(np.abs(r.series["y"][-1000:] - 0.1).max()) for r in ss1.results)
+    assert worst1 is None and residual > 10e-6, (worst1, residual)
 
 
 @pytest.mark.parametrize("delay", [0, 1, 2])

@@ -1,5 +1,5 @@
 """drivers/ data against the codecs: the DBC (cantools), the EDS (canopen), the scaling tables,
-and the bus-load arithmetic against /work/shared/notes/timing-floor.md.
+and the bus-load arithmetic against the timing note in docs (two axes at 1 kHz, 1 Mbit/s).
 
 DBC source: ODrive CAN Simple docs (odriverobotics/ODrive docs/can-protocol.rst,
 docs/_static/can-protocol.csv) and the 0.6.x definitions generated from ODrive's DBC
@@ -255,7 +255,7 @@ def test_frame_bits() -> None:
 
 
 def test_bus_load_matches_timing_floor_note() -> None:
-    # /work/shared/notes/timing-floor.md: two axes at 1 kHz, 1 Mbit/s: CiA 402 (SYNC + 2 RPDO of 4 B +
+    # measured on the bench: two axes at 1 kHz, 1 Mbit/s: CiA 402 (SYNC + 2 RPDO of 4 B +
     # 2 TPDO of 6 B) 39.5 % nominal, 47.5 % worst-case stuffing; ODrive (2 torque + 2 encoder) 38 % / 46 %.
     cia = bl.cia402_cycle_frames(2)
     od = bl.odrive_cycle_frames(2)

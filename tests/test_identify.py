@@ -39,7 +39,7 @@ COARSE_LIMITS = ExcitationLimits((-0.05, 0.05), u_max_v=5.0, v_max_mps=0.5)
 FINE = StageParams.from_h_c(0.025, 0.3, 0.02, 0.035)
 FINE_NOMINAL = StageParams.from_h_c(0.02, 0.2, 0.03, 0.03)
 FINE_LIMITS = ExcitationLimits((-1e-3, 1e-3), u_max_v=1.0, v_max_mps=0.05)
-# The paper's experimental values (Section 5, ERRATA): H, c, C_f+ / C_f-.
+# The paper's experimental values (Section 5, docs/paper-notes.md): H, c, C_f+ / C_f-.
 PAPER_COARSE = StageParams.from_h_c(0.2020, 2.25, 0.11, 0.13)
 PAPER_FINE = StageParams.from_h_c(0.1665, 1.35, 0.09, 0.29)
 

@@ -12,7 +12,15 @@ import pytest
 from rmtc_hil.config.daemon import LoopConfig, Pacing, RtConfig
 from rmtc_hil.config.loader import build
 from rmtc_hil.core.stats import histogram_ns, summarize_ns
-from rmtc_hil.edge.loop import FixedRateLoop, LoopStats, MonotonicClock, Pacer, SimClock, stop_on_signals
+from rmtc_hil.edge.loop import (
+    FixedRateLoop,
+    LoopStats,
+    MonotonicClock,
+    Pacer,
+    SimClock,
+    measure_floor,
+    stop_on_signals,
+)
 from rmtc_hil.edge.rt import configure_from, configure_realtime, demote_current_thread
 from rmtc_hil.errors import ConfigError
 
@@ -190,6 +198,20 @@ def test_from_config() -> None:
         build(LoopConfig, {"period_s": 0.001, "spin_margin_s": 0.002}, file="d.yaml")
     with pytest.raises(ConfigError, match="pacing"):
         build(LoopConfig, {"pacing": "busy"}, file="d.yaml")
+
+
+def test_floor_is_the_daemon_loop_with_an_empty_body() -> None:
+    """measure_floor on a simulated clock: a 3.5-period stall is 3 overruns, its lateness the max,
+    every cycle counted (the run is 2 s of 1 ms cycles, more than the default ring)."""
+    clock = SimClock()
+    clock.stall_at(700, 3_500_000)
+    cfg = LoopConfig(period_s=1e-3, stats_capacity=1024)
+    out = measure_floor(2.0, cfg, clock)
+    assert out["cycles"] == 2000 and out["overruns"] == 3 and out["overrun_episodes"] == 1
+    assert out["lateness_max_s"] == pytest.approx(3.5e-3)
+    assert out["lateness_p50_s"] == 0.0
+    with pytest.raises(ValueError, match=r"^seconds: must be in \(0, 3600\]"):
+        measure_floor(float("inf"), cfg, clock)
 
 
 def test_stop_on_signals_first_then_second() -> None:

@@ -15,7 +15,7 @@ from rmtc_hil.errors import TrajectoryError
 
 
 def closed_form(a: float, b: float, d: float) -> tuple[float, float, float]:
-    """ERRATA's corrected (9) and (13), written independently of the implementation."""
+    """The corrected (9) and (13) of docs/paper-notes.md, written independently of the implementation."""
     x = a * a * abs(d) / b
     t_s = (x + math.log(1.0 + math.sqrt(-math.expm1(-x)))) / a
     v_s = -b / a * math.expm1(-a * t_s)  # (11)
@@ -24,7 +24,7 @@ def closed_form(a: float, b: float, d: float) -> tuple[float, float, float]:
 
 
 def test_paper_plant_golden() -> None:
-    # Paper, Fig. 4 caption / ERRATA: (a, b, D) = (10, 5, 0.1 m) -> t_s = 0.2657 s, t_f = 0.3315 s.
+    # Paper, Fig. 4 caption / docs/paper-notes.md: (a, b, D) = (10, 5, 0.1 m) -> t_s = 0.2657 s, t_f = 0.3315 s.
     traj = plan(10.0, 5.0, 0.1)
     assert traj.t_s == pytest.approx(0.2657, abs=5e-5)
     assert traj.t_f == pytest.approx(0.3315, abs=5e-5)
@@ -33,7 +33,7 @@ def test_paper_plant_golden() -> None:
 
 
 def test_printed_eq14_fails_and_corrected_one_ends_at_d() -> None:
-    # ERRATA: (14) as printed (y(t_s) in the bracket instead of ẏ(t_s)) ends at 81.76 mm.
+    # paper notes: (14) as printed (y(t_s) in the bracket instead of ẏ(t_s)) ends at 81.76 mm.
     a, b = 10.0, 5.0
     traj = plan(a, b, 0.1)
     y_s, v_s, _ = traj.sample(traj.t_s)

@@ -10,7 +10,7 @@ scenario:
   plant: {a: 10.0, b: 5.0}                 # the REAL plant
   nominal: {a: 10.0, b: 5.0}               # the model the controller and the MTT are designed on
   distance_m: 0.1
-  gains:                                   # the paper's RMTC parameters (Section 4, ERRATA)
+  gains:                                   # the paper's RMTC parameters (Section 4, docs/paper-notes.md)
     k_p: 8100.0                            # K_P = 90² V/m
     k_d: 153.0                             # K_D = 2·0.85·√K_P V/(m/s)
     u_max_v: 1.3                           # marginal input |u| <= 1.3

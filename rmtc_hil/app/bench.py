@@ -3,19 +3,17 @@
 Runs the daemon (dual stage, the demo config by default) for ``--seconds`` of random moves at 1 kHz
 on the virtual bus, with the configured pacing and real-time settings, and reports lateness,
 overruns, compute time (read → compute → write), encoder-frame → torque-frame latency, bus load and
-CPU use. ``--floor`` also runs this machine's no-op loop floor (``shared/tools/loop_floor.py spin 1``)
-in the same invocation, right after, and reports both side by side with the ratios.
+CPU use. ``--floor`` also measures this machine's floor in the same invocation, right after: the
+daemon's own loop (:func:`rmtc_hil.edge.loop.measure_floor`, same period, pacing and real-time
+settings, in the same thread) with an empty body, and reports both side by side with the ratios.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,34 +24,10 @@ from rmtc_hil.app.output import info, print_json
 from rmtc_hil.config.drives import DriveProtocol
 from rmtc_hil.config.system import load_system, packaged_config
 from rmtc_hil.core.protocol.busload import Stuffing, bus_load, cia402_cycle_frames, odrive_cycle_frames
+from rmtc_hil.edge.loop import measure_floor
 from rmtc_hil.edge.telemetry import standard_channels
 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
 from rmtc_hil.errors import UsageError
-
-
-def floor_script() -> Path | None:
-    """``shared/tools/loop_floor.py`` beside the repository (CI lays shared/ next to the clone)."""
-    env = os.environ.get("RMTC_LOOP_FLOOR")
-    candidates = [Path(env)] if env else []
-    root = Path(__file__).resolve().parents[2]
-    candidates += [root.parent / "shared" / "tools" / "loop_floor.py", root / "shared" / "tools" / "loop_floor.py"]
-    return next((c for c in candidates if c.is_file()), None)
-
-
-def run_floor(seconds: float) -> dict[str, Any]:
-    script = floor_script()
-    if script is None:
-        return {"error": "shared/tools/loop_floor.py not found (set RMTC_LOOP_FLOOR)"}
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "floor.json"
-        proc = subprocess.run(
-            [sys.executable, str(script), "spin", "1", f"{seconds:g}", str(out)],
-            capture_output=True, text=True, check=False, timeout=seconds * 3 + 60,
-        )
-        if proc.returncode != 0 or not out.exists():
-            return {"error": f"loop_floor.py exited {proc.returncode}: {proc.stderr.strip()[-200:]}"}
-        data: dict[str, Any] = json.loads(out.read_text())
-        return data
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,12 +100,14 @@ def run(args: argparse.Namespace) -> int:
         out["rrd_bytes"] = Path(rrd_tmp.name).stat().st_size
         os.unlink(rrd_tmp.name)
     if args.floor:
-        info(f"rmtc-hil bench: measuring the loop floor ({seconds:g} s, spin + RT)")
-        floor = run_floor(seconds)
+        info(f"rmtc-hil bench: measuring the loop floor ({seconds:g} s, pacing {cfg.loop.pacing.value}, "
+             "empty cycle body)")
+        floor = measure_floor(seconds, cfg.loop)
         out["floor"] = floor
-        if "late_us_p99" in floor and out["lateness_p99_s"] is not None:
-            out["p99_ratio_to_floor"] = out["lateness_p99_s"] / max(floor["late_us_p99"] * 1e-6, 1e-9)
-            out["overruns_ratio_to_floor"] = out["overruns"] / max(floor["overruns_gt_1ms"], 1)
+        fp99 = floor.get("lateness_p99_s")
+        if fp99 is not None and out["lateness_p99_s"] is not None:
+            out["p99_ratio_to_floor"] = out["lateness_p99_s"] / max(float(fp99), 1e-9)
+            out["overruns_ratio_to_floor"] = out["overruns"] / max(int(floor["overruns"] or 0), 1)
     if args.json:
         print_json(out)
     else:

@@ -24,7 +24,7 @@ from rmtc_hil.app.daemon import Daemon, Law
 from rmtc_hil.config.daemon import ReferenceTime
 from rmtc_hil.config.system import GainDesign, SystemConfig
 from rmtc_hil.core.analysis import LoopAnalysis, analyse
-from rmtc_hil.core.controllers import NominalModel, TrackingController, make_controller
+from rmtc_hil.core.controllers import NominalModel, TrackingController, make_controller, q_text
 from rmtc_hil.core.design import design_dual, design_single
 from rmtc_hil.core.dual import DualStageController
 from rmtc_hil.core.moves import MovePlant, MoveQueue
@@ -162,8 +162,8 @@ class System:
         c = self.cfg.control
         g = c.gains
         txt = (f"control: {c.kind.value} on {control_timing(self.cfg).describe(self.cfg.loop.period_s)}; gains "
-               f"({c.design.value}) K_P = {g.k_p:.0f} V/m, K_D = {g.k_d:.1f} V·s/m, Q = {g.q_gain:.3f}/(1 − "
-               f"{g.q_pole:.3f} z⁻¹)")
+               f"({c.design.value}) K_P = {g.k_p:.0f} V/m, K_D = {g.k_d:.1f} V·s/m, "
+               f"{q_text(g.q_gain, g.q_pole, g.q_order)}")
         if c.fine is not None:
             txt += f", fine K_P2 = {c.fine.gains.k_p:.0f}, K_D2 = {c.fine.gains.k_d:.2f}"
         if self.analysis is not None:

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from rmtc_hil.core.analysis import LoopAnalysis
-from rmtc_hil.core.controllers import ControllerGains
+from rmtc_hil.core.controllers import ControllerGains, q_text
 from rmtc_hil.core.controllers import ControllerKind as K
 from rmtc_hil.core.design import RULE_TEXT, analyse_scenario, design_single
 from rmtc_hil.core.sim import SeedStats, SimSettings, paper_case, run_batch, seed_stats
@@ -161,7 +161,7 @@ def render(d: DelayData) -> list[str]:
             continue
         for ti, (label, _tm) in enumerate(tms):
             g = d.gains[(li, ti)]
-            gt = f"K_P = {g.k_p:.0f}, K_D = {g.k_d:.1f}, Q = {g.q_gain:.3f}/(1 − {g.q_pole:.3f} z⁻¹)"
+            gt = f"K_P = {g.k_p:.0f}, K_D = {g.k_d:.1f}, {q_text(g.q_gain, g.q_pole, g.q_order)}"
             A(f"| {law.label} | {label} | {gt} | {_margin_text(d.analysis[(li, ti)])} |")
     A("")
     unaware0 = d.analysis[(3, 0)]
@@ -187,12 +187,22 @@ def render(d: DelayData) -> list[str]:
       "applied over the last interval. On the nominal plant its loop is the undelayed one shifted in time. Its "
       f"gains come from the design rule: {RULE_TEXT}.")
     A("")
-    resid = residual_m(d.stats[(1, 1, 4)]) * 1e6
-    A("**Not met**: the paper's law (no feed-forward) made delay-aware does not hold ±10 µm in case 4 at one "
-      f"period of delay (its error over the last {RESIDUAL_WINDOW_S:g} s reaches {resid:.1f} µm, worst seed): "
-      "the 0.2 V, 40 rad/s "
-      "disturbance is compensated one prediction horizon late, and the residual sits at the band. It is "
-      "bounded (no limit cycle); with feed-forward (`rmtc-ff`) the same delay-aware design settles case 4.")
+    s4 = d.stats[(1, 1, 4)]
+    resid = residual_m(s4) * 1e6
+    g4 = d.gains[(1, 1)]
+    st4 = s4["settle_time_s"]
+    if st4.count == len(s4.seeds):
+        A(f"**Case 4 and the paper's law.** Made delay-aware, it settles case 4 at one period in every seed "
+          f"(worst {st4.max / s4['t_f'].mean:.3f}·t_f; its error over the last {RESIDUAL_WINDOW_S:g} s stays within "
+          f"{resid:.1f} µm). With the paper's first-order Q the rule reaches only 215 rad/s there and 10–12 µm of "
+          "the 0.2 V, 40 rad/s disturbance remain, at the band: the RPC's ψ̂_F difference feeds the command back "
+          "through a high pass that costs gain margin. The rule's second-order Q "
+          f"(q_order {g4.q_order}: {q_text(g4.q_gain, g4.q_pole, g4.q_order)}) rolls that feedback off and "
+          "cancels the observer's own lag, so the loop reaches a higher bandwidth (docs/drive-timing.md).")
+    else:
+        A(f"**Not met**: the paper's law made delay-aware does not hold ±10 µm in case 4 at one period of delay "
+          f"({st4.count}/{len(s4.seeds)} seeds settle; its error over the last {RESIDUAL_WINDOW_S:g} s reaches "
+          f"{resid:.1f} µm, worst seed).")
     A("")
     return L
 

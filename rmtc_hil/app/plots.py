@@ -169,7 +169,7 @@ def errata_figure(t: Any, printed: Any, corrected: Any, target_m: float, title: 
     """Deceleration arc: the printed (14) against the corrected one."""
     fig = Figure(figsize=(7.0, 3.8), layout="constrained")
     ax = fig.subplots()
-    ax.plot(t, np.asarray(corrected) * MM, color=COLORS[0], lw=1.4, label="(14) corrected (ERRATA)")
+    ax.plot(t, np.asarray(corrected) * MM, color=COLORS[0], lw=1.4, label="(14) corrected (docs/paper-notes.md)")
     ax.plot(t, np.asarray(printed) * MM, color=COLORS[3], lw=1.4, ls="--", label="(14) as printed")
     ax.axhline(target_m * MM, color="0.5", lw=0.8, ls=":", label="target D")
     ax.set_xlabel("t [s] (deceleration phase t_s ≤ t ≤ t_f)")

@@ -30,13 +30,12 @@ from numpy.typing import NDArray
 from scipy.linalg import schur
 
 from rmtc_hil.core.controllers import (
-    FirstOrderFilter,
     PerturbationCompensator,
     ReferenceSample,
     TrackingController,
 )
 from rmtc_hil.core.dual import DualStageController, FineController
-from rmtc_hil.core.filters import VelocityFilter
+from rmtc_hil.core.filters import FirstOrderFilter, SecondOrderFilter, VelocityFilter
 from rmtc_hil.core.plant import StageParams
 from rmtc_hil.core.predictor import DelayPredictor
 from rmtc_hil.core.timing import DriveTiming, DriveTimingModel, advance_period
@@ -50,6 +49,7 @@ _EPS = 1e-9  #: size of a state perturbation: far inside every saturation
 _STATE_FIELDS: dict[type, tuple[str, ...]] = {
     VelocityFilter: ("_prev", "value"),
     FirstOrderFilter: ("value",),
+    SecondOrderFilter: ("s1", "s2"),
     PerturbationCompensator: ("q_b", "q_f", "psi_f_prev", "_x1p", "_x2p", "_xd1p", "_xd2p", "_u_hist"),
     DelayPredictor: ("hist", "zeta"),
     DriveTimingModel: ("pipe", "z"),

@@ -8,7 +8,7 @@ kind               law
 =================  ============================================================================
 ``pd``             u = K_P·e + K_D·ė                         (tracks the MTT reference)
 ``pd-po``          PD − ψ̂_B, the standard perturbation observer (19)
-``rmtc``           PD − ψ̂, the robust perturbation compensator (21) as corrected in ERRATA:
+``rmtc``           PD − ψ̂, the robust perturbation compensator (21) as corrected in docs/paper-notes.md:
                    ψ̂(k) = ψ̂_B(k) + ψ̂_F(k) − ψ̂_F(k−1),
                    ψ̂_B(k) = Q[B⁺(x(k) − A·x(k−1)) − u(k−1)],
                    ψ̂_F(k) = Q[B⁺(x_d(k) − A·x_d(k−1)) − u(k−1)]           — the paper's law
@@ -16,7 +16,7 @@ kind               law
                    — OUR EXTENSION (not in the paper), exact for the nominal plant; by default
                    the observer uses a reference-aided velocity and drops ψ̂_F (see
                    :class:`ControllerGains` ``ff_*``: both measured better)
-``ptos``           PTOS (35)–(36), h1 corrected (ERRATA), printed (y_l, Φ, k1); a regulator to D
+``ptos``           PTOS (35)–(36), h1 corrected (docs/paper-notes.md), printed (y_l, Φ, k1); a regulator to D
 ``ptos-continuous`` the same with Φ, k1 derived from y_l by continuity
 =================  ============================================================================
 
@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from rmtc_hil.core.filters import FirstOrderFilter, Signal, VelocityFilter
+from rmtc_hil.core.filters import FirstOrderFilter, SecondOrderFilter, Signal, VelocityFilter
 from rmtc_hil.core.predictor import AugmentedModel, DelayPredictor
 from rmtc_hil.core.timing import DriveTiming
 
@@ -78,7 +78,7 @@ _LABELS = {
 
 
 class ErrorRateMode(enum.Enum):
-    """How the PD's ė is formed (the paper does not say; ERRATA: make it a named option)."""
+    """How the PD's ė is formed (the paper does not say; our reading: make it a named option)."""
 
     #: ė = filter (39) applied to e(k) = y_d(k) − x1(k) (same lag on reference and measurement)
     FILTERED_DIFFERENCE = "filtered-difference"
@@ -134,10 +134,29 @@ class ControllerGains:
     #: feed-forward by the same time, observe against the applied input (:mod:`rmtc_hil.core.predictor`).
     #: False = the delay-unaware law (only the observers' u(k−1) shifted by whole periods).
     delay_compensation: bool = True
+    #: the order of the observers' Q filters. 1: the paper's Q(z) = g/(1 − p z⁻¹). 2 (our extension,
+    #: chosen by the design rule where it reaches a higher bandwidth): ψ̂_B through
+    #: k(1 − p)(1 + p − 2p z⁻¹)/(1 − p z⁻¹)² (a zero cancels the poles' lag at low frequency, so
+    #: 1 − Q = O(ω²)), the RPC's ψ̂_F through k(1 − p)²/(1 − p z⁻¹)² (rolls its command feedback off
+    #: twice as fast); k = g/(1 − p), the same DC gain as order 1.
+    q_order: int = 1
 
     def __post_init__(self) -> None:
         check_loop_gains(self)
         _check(isinstance(self.error_rate, ErrorRateMode), "error_rate", "must be an ErrorRateMode")
+        _check(self.q_order in (1, 2) and not isinstance(self.q_order, bool), "q_order",
+               f"must be 1 or 2, got {self.q_order!r}")
+
+
+def q_text(q_gain: float, q_pole: float, q_order: int = 1) -> str:
+    """The Q filter of a gain set as one line (the order-1 form of the paper, or the order-2 pair)."""
+    if q_order == 1:
+        return f"Q = {q_gain:.3f}/(1 − {q_pole:.3f} z⁻¹)"
+    k = q_gain / (1.0 - q_pole)
+    n0 = k * (1.0 - q_pole) * (1.0 + q_pole)
+    n1 = 2.0 * k * q_pole * (1.0 - q_pole)
+    return (f"Q_B = ({n0:.3f} − {n1:.3f} z⁻¹)/(1 − {q_pole:.3f} z⁻¹)², "
+            f"Q_F = {k * (1.0 - q_pole) ** 2:.4f}/(1 − {q_pole:.3f} z⁻¹)²")
 
 
 @dataclass(frozen=True)
@@ -368,12 +387,19 @@ class PerturbationCompensator:
                  "psi_f_prev", "q_b", "q_f", "value")
 
     def __init__(self, model: NominalModel, q_gain: float, q_pole: float, *, feedforward: bool,
-                 input_delay_samples: int = 0) -> None:
+                 input_delay_samples: int = 0, q_order: int = 1) -> None:
         self.model = model
         self.feedforward = feedforward
         self.delay = int(input_delay_samples)
-        self.q_b = FirstOrderFilter(q_gain, q_pole)
-        self.q_f = FirstOrderFilter(q_gain, q_pole)
+        self.q_b: FirstOrderFilter | SecondOrderFilter
+        self.q_f: FirstOrderFilter | SecondOrderFilter
+        if q_order == 1:
+            self.q_b = FirstOrderFilter(q_gain, q_pole)
+            self.q_f = FirstOrderFilter(q_gain, q_pole)
+        else:  # see ControllerGains.q_order
+            k = q_gain / (1.0 - q_pole)
+            self.q_b = SecondOrderFilter.lead(k, q_pole)
+            self.q_f = SecondOrderFilter.plain(k, q_pole)
         self.reset(0.0)
 
     def reset(self, position: Signal) -> None:
@@ -463,7 +489,8 @@ class TrackingController:
         self.predictor = make_predictor(model, self.timing, g.delay_compensation, g.velocity_filter_w)
         self.compensator: PerturbationCompensator | None = (
             PerturbationCompensator(model, g.q_gain, g.q_pole, feedforward=rpc_ff,
-                                    input_delay_samples=self.timing.input_delay_samples) if compensate else None
+                                    input_delay_samples=self.timing.input_delay_samples,
+                                    q_order=g.q_order) if compensate else None
         )
         self.velocity = VelocityFilter(self.period_s, g.velocity_filter_w)
         self.error_filter = VelocityFilter(self.period_s, g.velocity_filter_w)
@@ -587,7 +614,7 @@ def make_predictor(model: NominalModel, timing: DriveTiming, enabled: bool,
 
 
 class PtosController:
-    """PTOS (35)–(36), h1 as corrected in ERRATA: a regulator of the measured position to the target."""
+    """PTOS (35)–(36), h1 as corrected in docs/paper-notes.md: a regulator of the measured position to the target."""
 
     def __init__(self, kind: ControllerKind, a: float, b: float, period_s: float,
                  params: PtosParams | None = None) -> None:

@@ -4,8 +4,11 @@ The paper's gains are tuned for its plant (10, 5) at zero delay, where they leav
 only 10–20° (:mod:`rmtc_hil.core.analysis`); a real drive's delay uses that up. The rule:
 
 1. **PD**: a critically damped pair at ω: K_P = ω²/b, K_D = (2ζω − a)/b, ζ = 1.
-2. **Observer**: Q(z) = (1 − p)/(1 − p·z⁻¹) (unity DC gain) with p = e^(−ω_q·T), ω_q = 0.75·ω.
-3. **Bandwidth**: ω is the largest value of ω_max·0.92^j, ω_max = 0.3/T, for which
+2. **Observer**: the paper's first-order Q(z) = (1 − p)/(1 − p·z⁻¹) (unity DC gain), p = e^(−ω_q·T),
+   ω_q = 0.75·ω; or the second-order pair of :attr:`ControllerGains.q_order` = 2 with ω_q = 0.3·ω
+   (ψ̂_B with a zero that cancels its poles' lag, the RPC's ψ̂_F with two poles).
+3. **Bandwidth**: ω is the largest value of ω_max·0.92^j, ω_max = 0.3/T, for which, with either Q
+   (the first-order one at equal ω),
    (a) the delay-augmented loop of the law on the nominal plant and the drive timing
    (:func:`rmtc_hil.core.analysis.analyse`, the delay-aware law) is stable with a phase margin
    ≥ 20° and a gain margin ≥ 4 dB, and
@@ -16,8 +19,11 @@ only 10–20° (:mod:`rmtc_hil.core.analysis`); a real drive's delay uses that u
    first, the highest of the six highest fine ω that passes.
 
 On the paper's plant at one period of delay (``cia402-sync``) this gives ω = 300 rad/s for rmtc-ff,
-K_P = 18 000 V/m, K_D = 118 V·s/m, Q = 0.22/(1 − 0.78 z⁻¹); see docs/drive-timing.md for the
-closed-loop poles, margins and settle times, and for the sweep the rule's constants came from.
+K_P = 18 000 V/m, K_D = 118 V·s/m, Q = 0.20/(1 − 0.80 z⁻¹). The paper's law rmtc reaches only 215 rad/s
+with the first-order Q (its ψ̂_F feeds the command back through a high pass, which costs gain
+margin), and leaves 10–12 µm of case 4's 0.2·sin(40t) V disturbance; with the second-order Q it
+reaches 300 rad/s and 3 µm. See docs/drive-timing.md for the closed-loop poles, margins and settle
+times, and for the sweeps the rule's constants came from.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rmtc_hil.core.analysis import LoopAnalysis, analyse
-from rmtc_hil.core.controllers import ControllerGains, ControllerKind, NominalModel, TrackingController
+from rmtc_hil.core.controllers import ControllerGains, ControllerKind, NominalModel, TrackingController, q_text
 from rmtc_hil.core.dual import DualStageController, FineStageGains, NmcGains
 from rmtc_hil.core.plant import StageParams
 from rmtc_hil.core.sim import Scenario, SingleStageScenario
@@ -37,6 +43,7 @@ from rmtc_hil.core.timing import DriveTiming
 
 ZETA = 1.0
 Q_RATIO = 0.75
+Q2_RATIO = 0.3  #: ω_q/ω of the second-order Q
 OMEGA_MAX_T = 0.3
 OMEGA_STEP = 0.92
 OMEGA_MIN = 5.0  #: rad/s: below this the rule gives up (ValueError)
@@ -45,9 +52,10 @@ MIN_GAIN_MARGIN_DB = 4.0
 NOISE_FRACTION = 0.1
 
 RULE_TEXT = (
-    "K_P = ω²/b, K_D = (2ζω − a)/b with ζ = 1; Q = (1 − p)/(1 − p z⁻¹), p = exp(−0.75·ω·T); ω the largest "
-    "of (0.3/T)·0.92^j whose delay-augmented loop has PM ≥ 20°, GM ≥ 4 dB and whose D-term puts at most "
-    "10 % of u_max of encoder noise into u"
+    "K_P = ω²/b, K_D = (2ζω − a)/b with ζ = 1; Q = (1 − p)/(1 − p z⁻¹), p = exp(−0.75·ω·T), or the "
+    "second-order Q (q_order 2) with p = exp(−0.3·ω·T); ω the largest of (0.3/T)·0.92^j whose "
+    "delay-augmented loop, with either Q (first-order at equal ω), has PM ≥ 20°, GM ≥ 4 dB and whose D-term "
+    "puts at most 10 % of u_max of encoder noise into u"
 )
 
 
@@ -61,6 +69,7 @@ class StageDesign:
     q_gain: float
     q_pole: float
     noise_u_v: float  #: RMS of u from the encoder noise through the D-term (the budget's measure)
+    q_order: int = 1  #: the observers' Q (:attr:`ControllerGains.q_order`)
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
@@ -86,19 +95,20 @@ class Design:
     def summary(self) -> str:
         c = self.coarse
         txt = (f"design rule: coarse ω = {c.omega_rad_s:.0f} rad/s → K_P = {c.k_p:.0f} V/m, K_D = {c.k_d:.1f} "
-               f"V·s/m, Q = {c.q_gain:.3f}/(1 − {c.q_pole:.3f} z⁻¹)")
+               f"V·s/m, {q_text(c.q_gain, c.q_pole, c.q_order)}")
         if self.fine is not None:
             f = self.fine
             txt += f"; fine ω = {f.omega_rad_s:.0f} rad/s → K_P2 = {f.k_p:.0f}, K_D2 = {f.k_d:.2f}"
         return txt + f"; {self.analysis.summary()}"
 
 
-def _stage(omega: float, a: float, b: float, period_s: float, w: float, sigma: float) -> StageDesign:
+def _stage(omega: float, a: float, b: float, period_s: float, w: float, sigma: float,
+           q_order: int = 1) -> StageDesign:
     k_p = omega * omega / b
     k_d = max(0.0, (2.0 * ZETA * omega - a) / b)
-    p = math.exp(-Q_RATIO * omega * period_s)
+    p = math.exp(-(Q_RATIO if q_order == 1 else Q2_RATIO) * omega * period_s)
     noise = k_d * sigma * math.sqrt(2.0) * (1.0 - w) / period_s
-    return StageDesign(omega, k_p, k_d, 1.0 - p, p, noise)
+    return StageDesign(omega, k_p, k_d, 1.0 - p, p, noise, q_order)
 
 
 def _grid(period_s: float) -> list[float]:
@@ -124,12 +134,14 @@ def _acceptable(an: LoopAnalysis) -> bool:
 def _coarse_candidates(kind: ControllerKind, a: float, b: float, period_s: float, timing: DriveTiming,
                        noise_std_m: float, g0: ControllerGains) -> list[tuple[StageDesign, ControllerGains]]:
     out = []
+    observed = kind in (ControllerKind.PD_PO, ControllerKind.RMTC, ControllerKind.RMTC_FF)
     for om in _grid(period_s):
-        st = _stage(om, a, b, period_s, g0.velocity_filter_w, noise_std_m)
-        if st.noise_u_v > NOISE_FRACTION * g0.u_max_v:
-            continue
-        out.append((st, dataclasses.replace(g0, k_p=st.k_p, k_d=st.k_d, q_gain=st.q_gain, q_pole=st.q_pole,
-                                            delay_compensation=True)))
+        for order in (1, 2) if observed else (1,):
+            st = _stage(om, a, b, period_s, g0.velocity_filter_w, noise_std_m, order)
+            if st.noise_u_v > NOISE_FRACTION * g0.u_max_v:
+                continue
+            out.append((st, dataclasses.replace(g0, k_p=st.k_p, k_d=st.k_d, q_gain=st.q_gain, q_pole=st.q_pole,
+                                                q_order=order, delay_compensation=True)))
     return out
 
 

@@ -5,11 +5,11 @@
 - The fine stage (position y2 relative to the coarse stage, travel |y2| ≤ R) corrects the end-point
   error e = r − (y1 + y2) = e1 − y2, clipped to the movable range (28)–(29):
   S_min = −R − y2, S_max = R − y2, e* = clip(e, S_min, S_max); u2 = K_P2·e* + K_D2·ė* [− ψ̂2].
-- Null-motion control (33)–(34) as corrected in ERRATA: τ_o = −k_P·y2 − k_D·ẏ2,
+- Null-motion control (33)–(34) as corrected in docs/paper-notes.md: τ_o = −k_P·y2 − k_D·ẏ2,
   n1 = −H1/(H1 + H2)·τ_o, n2 = H2/(H1 + H2)·τ_o, so n1/H1 + n2/H2 = 0: the null-motion inputs
   cause no end-point acceleration on the decoupled plant (26)–(27) and pull the fine stage home.
   They are added to the stage inputs before saturation, and each stage's compensator counts them
-  in the applied input u(k−1) (ERRATA).
+  in the applied input u(k−1) (docs/paper-notes.md).
 
 Fine-stage gains (defaults of :class:`FineStageGains`): the fine plant is (a2, b2) = (10, 50). The
 coarse loop with K_P = 90², K_D = 153 on (10, 5) has closed-loop poles at 56 and 718 rad/s (its

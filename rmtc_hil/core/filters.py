@@ -9,6 +9,10 @@ the state; its argument's type (float or array) decides which.
 - :class:`FirstOrderFilter`: the Q filter of the perturbation compensators,
   ``q(k) = p·q(k−1) + g·in(k)``, i.e. ``Q(z) = g/(1 − p·z⁻¹)`` (paper: g = 0.15, p = 0.85 in the
   simulation, 0.1/0.9 in the experiment). Unity DC gain when ``g = 1 − p``.
+- :class:`SecondOrderFilter`: ``Q(z) = (n0 + n1·z⁻¹)/(1 − p·z⁻¹)²``, the second-order Q of the
+  delay-aware design (:func:`SecondOrderFilter.lead`: 1 − Q vanishes to second order at DC, so a
+  ramp of the perturbation is followed without lag; :func:`SecondOrderFilter.plain`: two poles,
+  no zero, a steeper roll-off).
 """
 
 from __future__ import annotations
@@ -74,4 +78,48 @@ class FirstOrderFilter:
 
     def step(self, x: Signal) -> Signal:
         self.value = self.p * self.value + self.g * x
+        return self.value
+
+
+class SecondOrderFilter:
+    """``Q(z) = (n0 + n1·z⁻¹)/(1 − p·z⁻¹)²`` as two cascaded poles s1, s2 and a numerator on s2."""
+
+    __slots__ = ("n0", "n1", "p", "s1", "s2", "value")
+
+    def __init__(self, n0: float, n1: float, p: float) -> None:
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"p: must be in [0, 1), got {p}")
+        self.n0 = float(n0)
+        self.n1 = float(n1)
+        self.p = float(p)
+        self.reset(0.0)
+
+    @classmethod
+    def lead(cls, dc_gain: float, p: float) -> SecondOrderFilter:
+        """DC gain ``dc_gain`` and zero DC group delay: n1 = −2p(1−p)·k, n0 = (1−p)(1+p)·k, so
+        Q(e^{jωT}) = k·(1 + O(ω²)) in magnitude and phase (the zero cancels the poles' lag)."""
+        return cls(dc_gain * (1.0 - p) * (1.0 + p), -dc_gain * 2.0 * p * (1.0 - p), p)
+
+    @classmethod
+    def plain(cls, dc_gain: float, p: float) -> SecondOrderFilter:
+        """DC gain ``dc_gain``, two poles at p and no zero: (1 − p)²·k/(1 − p·z⁻¹)²."""
+        return cls(dc_gain * (1.0 - p) ** 2, 0.0, p)
+
+    @property
+    def dc_gain(self) -> float:
+        return (self.n0 + self.n1) / (1.0 - self.p) ** 2
+
+    def reset(self, value: Signal = 0.0) -> None:
+        """At rest with output ``value`` (a constant input of value/dc_gain)."""
+        k = self.dc_gain
+        x = value * (1.0 / k) if k != 0.0 else value * 0.0  # the constant input behind ``value``
+        self.s1: Signal = x / (1.0 - self.p)
+        self.s2: Signal = x / (1.0 - self.p) ** 2
+        self.value: Signal = value * 1.0
+
+    def step(self, x: Signal) -> Signal:
+        s1 = self.p * self.s1 + x
+        s2 = self.p * self.s2 + s1
+        self.value = self.n0 * s2 + self.n1 * self.s2
+        self.s1, self.s2 = s1, s2
         return self.value

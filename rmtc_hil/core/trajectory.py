@@ -1,11 +1,11 @@
 """Minimum-time trajectory (MTT) of the mass-damper plant ÿ + aẏ = b·(u − f_c·sgn ẏ), |u| ≤ 1.
 
-Section 2.1 of the paper, eqs (9)–(16), as corrected by ERRATA.md, and Remark 1 (Coulomb friction):
+Section 2.1 of the paper, eqs (9)–(16), as corrected in docs/paper-notes.md, and Remark 1 (Coulomb friction):
 the move accelerates with u = +1 up to the switching time t_s, then decelerates with u = −1 and
 arrives at rest at D at t_f. With a normalised Coulomb friction f_c the acceleration phase sees
 b₁ = b(1 − f_c) and the deceleration phase b₂ = b(1 + f_c); the switching velocity v_s solves
 
-    b₁·ln(1 − a·v/b₁) + b₂·ln(1 + a·v/b₂) = −a²·D                           (ERRATA, Remark 1)
+    b₁·ln(1 − a·v/b₁) + b₂·ln(1 + a·v/b₂) = −a²·D                           (paper notes, Remark 1)
 
 and t_s = −ln(1 − a·v_s/b₁)/a, t_f = t_s + ln(1 + a·v_s/b₂)/a. Without friction this is the closed
 form t_s = [a²D/b + ln(1 + √(1 − e^(−a²D/b)))]/a (the cancellation-free (9)).

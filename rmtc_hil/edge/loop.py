@@ -8,8 +8,9 @@ Overrun policy (skip, never burst): when a cycle wakes ``late ≥ period`` after
 cycle index ``k`` jumps by that number before the cycle runs, so ``k·period`` stays the real
 elapsed time (the controller and the reference see real time; nothing is replayed in a burst of
 catch-up cycles). The cycle then runs once, late, and the next deadline is the next grid point
-in the future. An overrun counted this way matches ``loop_floor.py``'s count of cycles woken more
-than one period late (a stall of L periods gives ⌊L⌋ of them in both).
+in the future. An overrun counted this way is a deadline the loop slept through: a stall of L
+periods gives ⌊L⌋ of them. :func:`measure_floor` runs this very loop with an empty body, the
+machine's floor that ``bench --floor`` reports beside the daemon's figures.
 
 The loop body is ``cycle(k, now_ns)``: ``k`` the cycle index on the grid, ``now_ns`` the
 wake-up time (``t0 + k·period + lateness``). The loop records lateness and the body's duration
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import signal
 import threading
 import time
@@ -390,6 +392,35 @@ class FixedRateLoop:
         if not self._stop:
             self.stop_reason = f"{n} cycles done"
         return LoopResult(n, pacer.overruns, k, self.stop_reason, stats.snapshot())
+
+
+# --------------------------------------------------------------------------- the machine's floor
+
+
+def measure_floor(seconds: float, cfg: LoopConfig, clock: Clock | None = None) -> dict[str, float | int | None]:
+    """The timing floor of this machine: :class:`FixedRateLoop` with ``cfg``'s period and pacing and
+    a body that does nothing, for ``seconds`` (in the calling thread, with its scheduling policy).
+    Returns :meth:`LoopStats.summary` plus ``seconds`` and ``cpu_fraction`` (process CPU / wall)."""
+    if not (isinstance(seconds, int | float) and 0.0 < seconds <= 3600.0):
+        raise ValueError(f"seconds: must be in (0, 3600], got {seconds!r}")
+
+    def idle(_k: int, _now_ns: int) -> None:
+        return None
+
+    loop = FixedRateLoop.from_config(idle, cfg, clock)
+    cycles = max(1, round(seconds / cfg.period_s))
+    loop.stats = LoopStats(max(cfg.stats_capacity, cycles))
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    loop.run(max_cycles=cycles)
+    wall = time.perf_counter() - wall0
+    out = loop.stats.summary()
+    out["seconds"] = round(wall, 3)
+    try:
+        out["sched_fifo"] = int(os.sched_getscheduler(0) == os.SCHED_FIFO)
+    except (OSError, AttributeError):
+        out["sched_fifo"] = None
+    out["cpu_fraction"] = round((time.process_time() - cpu0) / wall, 3) if wall > 0 else None
+    return out
 
 
 # --------------------------------------------------------------------------- signals
