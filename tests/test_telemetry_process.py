@@ -9,6 +9,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from rmtc_hil.edge.telemetry import EventLevel, read_rrd, standard_channels
 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
@@ -87,3 +88,37 @@ def test_sigkill_of_the_parent_leaves_a_valid_recording(tmp_path: Path) -> None:
         assert time.monotonic() < deadline, "the telemetry process did not finish the recording"
         time.sleep(0.2)
     assert list(c.scalars["endpoint/position_m"].cycle) == list(range(2000))
+
+
+_RT_PARENT = """
+import os, sys
+from rmtc_hil.edge.telemetry import standard_channels
+from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
+cpu = max(os.sched_getaffinity(0))
+os.sched_setaffinity(0, {cpu})
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    fifo = 1
+except OSError:
+    fifo = 0
+sink = ProcessRerunSink(standard_channels(True), rrd_path=sys.argv[1])
+pid = sink._proc.pid
+policy = os.sched_getscheduler(pid)
+affinity = sorted(os.sched_getaffinity(pid))
+sink.close()
+print(fifo, cpu, policy, ",".join(map(str, affinity)))
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs to leave the loop's one")
+def test_the_recording_process_leaves_the_loops_policy_and_cpu(tmp_path: Path) -> None:
+    """A sink created after the loop went real time (demo --rrd, run --rrd) must not record from the
+    loop's CPU at SCHED_FIFO: that cost 146 overruns in 20 s of `demo --loop --rrd` (0 without)."""
+    proc = subprocess.run([sys.executable, "-c", _RT_PARENT, str(tmp_path / "x.rrd")], capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "RERUN_ANALYTICS": "0"}, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    fifo, cpu, policy, affinity = proc.stdout.split()
+    assert int(policy) == os.SCHED_OTHER
+    assert str(cpu) not in affinity.split(","), (cpu, affinity)
+    if not int(fifo):
+        pytest.skip("SCHED_FIFO not permitted here: only the affinity part was checked")

@@ -37,7 +37,7 @@ from rmtc_hil.errors import TelemetryError
 
 _HEAD, _TAIL, _CLOSED, _READY = range(4)
 _CTL = 4  # int64 control words before the ring
-_POLL_S = 0.05
+_POLL_S = 0.1  #: the child's batch period: rows per chunk (≈ 100 at 1 kHz) and the live view's latency
 
 
 def _views(buf: Any, capacity: int, n: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
@@ -161,6 +161,9 @@ def _child_main(shm_name: str, capacity: int, paths: tuple[str, ...], rrd_path: 
                 connect_addr: str | None, app_id: str, events: Any, parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # A child started after the loop went real time inherits SCHED_FIFO and the loop's CPU: it would
+    # then compete with the loop it records (measured: 146 overruns in 20 s of `demo --rrd` vs 0).
+    _leave_the_loops_cpu()
     from rmtc_hil.edge.telemetry.rerun_sink import RerunSink
 
     shm = shared_memory.SharedMemory(name=shm_name)
@@ -179,7 +182,7 @@ def _child_main(shm_name: str, capacity: int, paths: tuple[str, ...], rrd_path: 
                 ctl[_TAIL] = head
             elif closing:
                 break
-            else:
+            if not closing:  # one batch per period: chunks of ~100 rows at 1 kHz, latency ≤ _POLL_S + send
                 time.sleep(_POLL_S)
         _drain_events(sink, events)
     finally:
@@ -190,6 +193,18 @@ def _child_main(shm_name: str, capacity: int, paths: tuple[str, ...], rrd_path: 
         if orphaned:  # the parent died without closing us: nobody else will free the ring
             with contextlib.suppress(Exception):
                 shm.unlink()
+
+
+def _leave_the_loops_cpu() -> None:
+    """SCHED_OTHER, and off the CPUs this process was pinned to if that is not all of them."""
+    from rmtc_hil.edge.rt import demote_current_thread
+
+    try:
+        pinned = os.sched_getaffinity(0)
+    except (OSError, AttributeError):
+        pinned = set()
+    every = set(range(os.cpu_count() or 1))
+    demote_current_thread(tuple(sorted(pinned)) if pinned and pinned != every else None)
 
 
 def _drain_events(sink: Any, events: Any) -> None:
