@@ -124,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="daemon + emulator in one process on an in-process bus")
     p.add_argument("--duration", type=positive_float, default=None, help="seconds of moves")
+    p.add_argument("--loop", action="store_true",
+                   help="keep moving (the scripted moves over and over) until Ctrl-C or --duration: to watch "
+                        "live with --viewer or --connect")
     p.add_argument("--config", default=None, help="demo config (default: the packaged configs/demo.yaml)")
     p.add_argument("--json", action="store_true")
     _add_rerun(p)

@@ -222,7 +222,7 @@ def test_rrd_is_readable_and_holds_the_run(capsys: pytest.CaptureFixture[str], t
     end = contents.scalars["endpoint/position_m"]
     assert np.array_equal(end.cycle, np.arange(n))
     np.testing.assert_allclose(end.values, res.series["y"], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(contents.scalars["endpoint/error_um"].values, res.series["e"] * 1e6, atol=1e-9)
+    np.testing.assert_allclose(contents.entities["endpoint/error_um"].values[:, 0], res.series["e"] * 1e6, atol=1e-9)
     np.testing.assert_allclose(contents.scalars["coarse/u_v"].values, res.series["u"], atol=1e-15)
     assert contents.scalars["coarse/u_limit_pos_v"].values[0] == 1.3
     if "dual" in path:

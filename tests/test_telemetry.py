@@ -20,8 +20,9 @@ from rmtc_hil.edge.telemetry import (
     log_simulation,
     logged_paths,
     open_sink,
+    per_cycle_channels,
+    rerun_layout,
     standard_channels,
-    um_path,
     viewer_url,
 )
 from rmtc_hil.errors import RmtcError, TelemetryError
@@ -61,11 +62,29 @@ def test_channels_reject_bad_schemas() -> None:
     assert issubclass(TelemetryError, RmtcError) and issubclass(TelemetryError, ValueError)
 
 
-def test_um_paths_and_logged_paths() -> None:
-    assert um_path("endpoint/error_m") == "endpoint/error_um"
-    assert um_path("coarse/position_m") is None
-    lp = logged_paths(standard_channels(True))
-    assert {"endpoint/error_um", "coarse/error_um", "fine/error_um", "telemetry/dropped"} <= set(lp)
+def test_rerun_layout_groups_each_quantity_into_one_entity() -> None:
+    """Every channel in exactly one entity, in plot units; the limits are the only constant ones."""
+    ch = standard_channels(True)
+    layout = rerun_layout(ch)
+    by = {e.entity: e for e in layout}
+    assert sorted(c for e in layout for c in e.channels) == sorted(ch.paths)
+    eff = by["coarse/effort_v"]
+    assert eff.channels == tuple(f"coarse/{x}" for x in ("u_v", "u_feedback_v", "psi_hat_v", "u_ff_v", "u_nmc_v"))
+    assert eff.names == ("u (sent)", "PD", "ψ̂", "u_ff", "NMC") and eff.scale == 1.0
+    assert [ch.paths[i] for i in eff.indices] == list(eff.channels)
+    assert by["endpoint/position_mm"].channels == ("endpoint/reference_m", "endpoint/position_m")
+    assert by["endpoint/position_mm"].names == ("end point MTT", "end point measured")
+    assert by["endpoint/position_mm"].scale == 1e3 and by["fine/stroke_um"].scale == 1e6
+    assert by["loop/timing_us"].channels == ("loop/lateness_s", "loop/compute_s", "loop/latency_s")
+    constant = {e.entity for e in layout if not e.per_cycle}
+    assert constant == {"coarse/u_limit_v", "fine/u_limit_v", "fine/stroke_limit_um"}
+    assert set(per_cycle_channels(ch)) == set(ch.paths) - {c for e in layout if not e.per_cycle for c in e.channels}
+    assert len(layout) == 16 and len(ch.paths) == 32  # 32 channels in 16 entities
+    lp = logged_paths(ch)
+    assert {"endpoint/error_um", "coarse/effort_v", "fine/stroke_um", "telemetry/dropped"} <= set(lp)
+    # a channel outside every group is an entity of its own
+    odd = rerun_layout(Channels(("x/custom", "coarse/u_v")))
+    assert [(e.entity, e.channels) for e in odd] == [("x/custom", ("x/custom",)), ("coarse/effort_v", ("coarse/u_v",))]
     assert drive_event_path("coarse") == "events/drive/coarse"
 
 
@@ -211,17 +230,19 @@ def _views(container: object) -> dict[str, list[str]]:
 
 def test_default_blueprint_shows_the_required_plots() -> None:
     views = _views(default_blueprint(standard_channels(True)).root_container)
-    assert "/endpoint/position_m" in views["End point vs MTT (m)"]
-    assert "/endpoint/reference_m" in views["End point vs MTT (m)"]
-    assert set(views["Tracking errors (µm)"]) == {"/endpoint/error_um", "/coarse/error_um", "/fine/error_um"}
+    assert views["End point (mm): MTT and measured"] == ["/endpoint/position_mm"]
+    # the fine stage's error is the end point's: drawn once
+    assert views["Tracking error (µm)"] == ["/endpoint/error_um", "/coarse/error_um"]
     for stage in ("Coarse", "Fine"):
-        eff = views[f"{stage} control effort (V)"]
         s = stage.lower()
-        assert {f"/{s}/u_v", f"/{s}/u_limit_pos_v", f"/{s}/u_limit_neg_v"} <= set(eff)
-    assert set(views["Fine stroke (m), limits ±R"]) == {
-        "/fine/stroke_m", "/fine/stroke_limit_pos_m", "/fine/stroke_limit_neg_m"}
-    assert {"/loop/lateness_s", "/loop/compute_s", "/loop/latency_s"} <= set(views["Loop timing (s)"])
+        assert views[f"{stage} control effort (V)"] == [f"/{s}/effort_v", f"/{s}/u_limit_v"]
+    assert views["Fine stroke (µm) against ±R"] == ["/fine/stroke_um", "/fine/stroke_limit_um"]
+    assert views["Loop timing (µs)"] == ["/loop/timing_us"]
+    assert views["Overruns, dropped samples"] == ["/loop/overruns", "/telemetry/dropped"]
     assert "Events" in views and "Run metadata" in views
+    # no series in two plots
+    plotted = [c for name, cs in views.items() if name not in ("Events", "Run metadata") for c in cs]
+    assert len(plotted) == len(set(plotted))
     single = _views(default_blueprint(standard_channels(False)).root_container)
-    assert "Fine control effort (V)" not in single and "Fine stroke (m), limits ±R" not in single
-    assert single["Tracking errors (µm)"] == ["/endpoint/error_um", "/coarse/error_um"]
+    assert "Fine control effort (V)" not in single and "Fine stroke (µm) against ±R" not in single
+    assert single["Tracking error (µm)"] == ["/endpoint/error_um", "/coarse/error_um"]

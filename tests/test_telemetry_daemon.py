@@ -37,8 +37,8 @@ from rmtc_hil.edge.telemetry import (
     drive_event_path,
     logged_paths,
     read_rrd,
+    rerun_layout,
     standard_channels,
-    um_path,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -74,28 +74,31 @@ def _record(cfg: SystemConfig, rrd: Path | None) -> tuple[int, int, dict[str, ob
 
 
 def _assert_complete(c: RrdContents, n: int, dual: bool = True) -> None:
-    """Every per-cycle entity has exactly the cycles 0..n-1, once each; nothing was dropped."""
+    """Every per-cycle entity has exactly the cycles 0..n-1, once each; the constant limits are
+    sampled at both ends of the run; every channel reads back; nothing was dropped."""
     ch = standard_channels(dual)
-    expected = list(ch.paths) + [u for u in (um_path(p) for p in ch.paths) if u is not None]
-    assert len(expected) == len(ch.paths) + (3 if dual else 2)
-    missing = [p for p in expected if p not in c.scalars]
+    layout = rerun_layout(ch)
+    missing = [e.entity for e in layout if e.entity not in c.entities]
     assert not missing, f"entities missing from the recording: {missing}"
+    assert set(ch.paths) <= set(c.scalars)
     cycles = np.arange(n)
-    for p in expected:
-        s = c.scalars[p]
-        assert len(s.cycle) == n, f"{p}: {len(s.cycle)} samples for {n} cycles"
-        assert np.array_equal(s.cycle, cycles), f"{p}: cycle indices not exactly 0..{n - 1}"
-        assert np.all(np.diff(s.monotonic_ns) >= 0), f"{p}: monotonic time goes backwards"
-        assert np.all(np.isfinite(s.values)), p
-    for u in [um_path(p) for p in ch.paths]:
-        if u is not None:
-            base = c.scalars[u[: -len("error_um")] + "error_m"].values
-            assert np.allclose(c.scalars[u].values, base * 1e6), u
+    for e in layout:
+        s = c.entities[e.entity]
+        assert s.values.shape[1] == len(e.channels), e.entity
+        assert np.all(np.diff(s.monotonic_ns) >= 0), f"{e.entity}: monotonic time goes backwards"
+        assert np.all(np.isfinite(s.values)), e.entity
+        if e.per_cycle:
+            assert len(s.cycle) == n, f"{e.entity}: {len(s.cycle)} samples for {n} cycles"
+            assert np.array_equal(s.cycle, cycles), f"{e.entity}: cycle indices not exactly 0..{n - 1}"
+        else:
+            assert s.cycle[0] == 0 and s.cycle[-1] == n - 1 and np.all(np.diff(s.cycle) > 0), e.entity
+    for stage in ("endpoint", "coarse", "fine"):
+        assert np.allclose(c.entities[f"{stage}/error_um"].values[:, 0], c.scalars[f"{stage}/error_m"].values * 1e6)
     # the sink's own counters: present, logged at the last cycle, zero
     for p in (DROPPED_PATH, EVENTS_DROPPED_PATH):
         assert p in c.scalars and int(c.scalars[p].cycle[-1]) == n - 1, p
         assert np.all(c.scalars[p].values == 0), f"{p}: {c.scalars[p].values}"
-    assert set(logged_paths(ch)) <= set(c.scalars)
+    assert set(logged_paths(ch)) <= set(c.entities)
 
 
 def test_demo_recording_is_complete_and_exact(virtual_channel: str, tmp_path: Path) -> None:
@@ -111,7 +114,9 @@ def test_demo_recording_is_complete_and_exact(virtual_channel: str, tmp_path: Pa
     n2, _, _, mem = _record(_cfg(virtual_channel + "-mem"), None)
     assert mem is not None and n2 == n and np.array_equal(mem.k, np.arange(n))
     for p in CONTROL_PATHS:
-        assert np.array_equal(c.scalars[p].values, mem.column(p)), p
+        ours = c.scalars[p]
+        # (positions are recorded in mm, errors and the stroke in µm: back in SI to within an ulp)
+        np.testing.assert_allclose(ours.values, mem.column(p)[ours.cycle], rtol=1e-15, atol=1e-300, err_msg=p)
 
     # what the plots show: the moves, the limits, the stroke inside ±R, µm-scale errors
     ref = c.scalars["endpoint/reference_m"].values
@@ -119,13 +124,13 @@ def test_demo_recording_is_complete_and_exact(virtual_channel: str, tmp_path: Pa
     for target in DEMO_TARGETS_M:
         assert np.any(np.abs(ref - target) < 1e-12), f"reference never reaches {target}"
     assert abs(pos[-1] - DEMO_TARGETS_M[-1]) < 50e-6
-    assert np.max(np.abs(c.scalars["endpoint/error_um"].values)) < 50.0
+    assert np.max(np.abs(c.entities["endpoint/error_um"].values)) < 50.0
     for stage in ("coarse", "fine"):
         hi = c.scalars[f"{stage}/u_limit_pos_v"].values
         lo = c.scalars[f"{stage}/u_limit_neg_v"].values
         assert np.all(hi == 1.3) and np.all(lo == -1.3), stage
         u = c.scalars[f"{stage}/u_v"].values
-        assert np.all(u <= hi + 1e-12) and np.all(u >= lo - 1e-12), stage
+        assert np.all(u <= hi.max() + 1e-12) and np.all(u >= lo.min() - 1e-12), stage
     assert np.all(c.scalars["fine/stroke_limit_pos_m"].values == 0.0005)
     assert np.all(c.scalars["fine/stroke_limit_neg_m"].values == -0.0005)
     assert np.max(np.abs(c.scalars["fine/stroke_m"].values)) < 0.0005
@@ -134,7 +139,7 @@ def test_demo_recording_is_complete_and_exact(virtual_channel: str, tmp_path: Pa
     # metadata: config, versions, controller mode, start time
     doc = c.static_texts[META_PATH]
     for key in ("config", "rmtc_hil", "python", "rerun_sdk", "controller", "start_time"):
-        assert f"`{key}" in doc, key
+        assert f"- **{key}" in doc, key
     props = c.properties["rmtc"]
     assert props["controller"] == "rmtc-ff" and props["source"] == "test"
     assert props["dual_stage"] is True and props["rerun_sdk"]
@@ -147,7 +152,7 @@ def test_demo_recording_is_complete_and_exact(virtual_channel: str, tmp_path: Pa
     assert faults[0] == "enable: enabled" and not any("trip" in t for t in faults)
     for name in ("coarse", "fine"):
         states = [e.text for e in c.texts[drive_event_path(name)]]
-        assert states[0] == "enabled" and states[-1] == "disabled", (name, states)
+        assert states[0] == f"{name}: enabled" and states[-1] == f"{name}: disabled", (name, states)
 
 
 def test_drive_fault_is_recorded_as_events(virtual_channel: str, tmp_path: Path) -> None:
@@ -163,7 +168,7 @@ def test_drive_fault_is_recorded_as_events(virtual_channel: str, tmp_path: Path)
     assert "drive_fault" in trips[0].text and "0x2310" in trips[0].text
     assert 0 < trips[0].cycle < n
     fine = c.texts[drive_event_path("fine")]
-    assert any(e.text.startswith("fault") and e.level == "ERROR" for e in fine), [e.text for e in fine]
+    assert any(e.text.startswith("fine: fault") and e.level == "ERROR" for e in fine), [e.text for e in fine]
     # the trip cuts the effort: after it the commands are zero
     u = c.scalars["coarse/u_v"].values
     assert np.all(u[trips[0].cycle + 1:] == 0.0)
@@ -240,4 +245,4 @@ def test_sigterm_mid_move_leaves_a_complete_recording(tmp_path: Path) -> None:
     assert step[-1] < 1e-5 < step[0]
     assert np.all(np.abs(pos[n - 20:] - ref[n - 20:]) < 50e-6)
     for name in ("coarse", "fine"):
-        assert c.texts[drive_event_path(name)][-1].text == "disabled", name
+        assert c.texts[drive_event_path(name)][-1].text == f"{name}: disabled", name

@@ -26,6 +26,7 @@ from rmtc_hil.edge.telemetry import (
     log_simulation,
     logged_paths,
     open_sink,
+    per_cycle_channels,
     read_rrd,
     standard_channels,
 )
@@ -78,16 +79,24 @@ def test_record_3000_cycles_and_read_back_every_sample(tmp_path: Path) -> None:
     assert rec.application_id == "rmtc-hil"
     assert rec.n_blueprints >= 1  # the default blueprint travels with the recording
     assert "meta" in rec.static_paths and "__properties/rmtc" in rec.static_paths
+    every = set(per_cycle_channels(ch))
     for path in ch.paths:
         ser = rec.scalars[path]
-        np.testing.assert_array_equal(ser.cycle, np.arange(n))  # exactly one sample per cycle index
-        np.testing.assert_array_equal(ser.monotonic_ns, np.arange(n) * 1_000_000)
-        np.testing.assert_array_equal(ser.values, expected[:, ch.index(path)])
+        if path in every:
+            np.testing.assert_array_equal(ser.cycle, np.arange(n))  # exactly one sample per cycle index
+            np.testing.assert_array_equal(ser.monotonic_ns, np.arange(n) * 1_000_000)
+        else:  # a constant limit: the first and last cycle of each batch
+            assert ser.cycle[0] == 0 and ser.cycle[-1] == n - 1 and 2 <= len(ser.cycle) < n // 10, path
+        # SI back from the recorded mm / µm / µs to within an ulp
+        np.testing.assert_allclose(ser.values, expected[ser.cycle, ch.index(path)], rtol=1e-15, err_msg=path)
     for path in logged_paths(ch):
-        assert path in rec.scalars, path
+        assert path in rec.entities, path
     for src in ("endpoint", "coarse", "fine"):
-        np.testing.assert_allclose(rec.scalars[f"{src}/error_um"].values,
+        np.testing.assert_allclose(rec.entities[f"{src}/error_um"].values[:, 0],
                                    expected[:, ch.index(f"{src}/error_m")] * 1e6)
+    eff = rec.entities["coarse/effort_v"].values
+    assert eff.shape == (n, 5)
+    np.testing.assert_array_equal(eff[:, 2], expected[:, ch.index("coarse/psi_hat_v")])
     assert rec.scalars["telemetry/dropped"].values[-1] == 0
     for ek, path, text, level in events:
         (entry,) = rec.texts[path]
@@ -156,10 +165,12 @@ def test_log_simulation_writes_a_whole_run(tmp_path: Path) -> None:
     log_simulation(rrd, ch, t, table, meta={"controller": "rmtc-ff", "seed": 3})
     rec = read_rrd(rrd)
     assert rec.n_blueprints >= 1 and "meta" in rec.static_paths
-    for path in ch.paths:
+    for path in per_cycle_channels(ch):
         np.testing.assert_array_equal(rec.scalars[path].cycle, np.arange(n))
-        np.testing.assert_array_equal(rec.scalars[path].values, table[:, ch.index(path)])
-    np.testing.assert_array_equal(rec.scalars["fine/error_um"].values, table[:, ch.index("fine/error_m")] * 1e6)
+        np.testing.assert_allclose(rec.scalars[path].values, table[:, ch.index(path)], rtol=1e-15, atol=1e-300)
+    for path in set(ch.paths) - set(per_cycle_channels(ch)):  # one batch: the run's first and last cycle
+        np.testing.assert_array_equal(rec.scalars[path].cycle, [0, n - 1])
+    np.testing.assert_array_equal(rec.entities["fine/error_um"].values[:, 0], table[:, ch.index("fine/error_m")] * 1e6)
 
 
 _HELPER = textwrap.dedent(
@@ -207,7 +218,7 @@ def _run_helper(tmp_path: Path, mode: str) -> tuple[subprocess.Popen[str], Path,
 
 def _assert_complete(rrd: Path, last: int) -> None:
     rec = read_rrd(rrd)
-    for path in standard_channels(dual=True).paths:
+    for path in per_cycle_channels(standard_channels(dual=True)):
         cyc = rec.scalars[path].cycle
         # every cycle up to the last one the producer completed (the signal may land between
         # log_cycle returning and `last = k`, hence one more is allowed), no gaps, no duplicates

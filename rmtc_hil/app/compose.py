@@ -324,6 +324,8 @@ def build_system(
         # start from the measured position, enabled, holding
         sup.enable()
         daemon.script.extend(_script_targets(cfg))
+        if cfg.script.loop:
+            daemon.script_loop = tuple(daemon.script)
         system = System(cfg, group, daemon, loop, sink, emulator, rt_report, closers, analysis=analysis)
         return system
     except BaseException:

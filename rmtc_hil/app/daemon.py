@@ -104,6 +104,9 @@ class Daemon:
         #: commands from this process (scripts, signals, tests): the same requests ctl sends
         self.commands: collections.deque[CtlRequest] = collections.deque()
         self.script: collections.deque[float] = collections.deque()  #: moves fed to the queue as it drains
+        #: queued again whenever :attr:`script` runs dry (``demo --loop``); cleared by a controlled stop
+        self.script_loop: tuple[float, ...] = ()
+        self.script_loop_until_s: float | None = None  #: stop re-queueing at this time (the move in hand finishes)
         self.command_capacity = command_queue
         self.status: dict[str, Any] = {}
         self.k = 0
@@ -115,7 +118,8 @@ class Daemon:
         self.stop_on_fault = False
         self.stop_requested = False
         self.last_command_error: str | None = None  #: why the last in-process command was refused
-        self.controlled_stop = False
+        self.controlled_stop = False  #: end the run once the moves are done
+        self.stop_requested = False  #: a controlled stop was asked for (signal): script cleared, motion stopped
         self.faults = 0
         self.max_following_error_m = 0.0
         self._shut = False
@@ -256,6 +260,11 @@ class Daemon:
             if req is not None:
                 self._handle_ctl(req, t_s)
         script = self.script
+        if self.script_loop and self.script_loop_until_s is not None and t_s >= self.script_loop_until_s:
+            self.script_loop = ()
+            script.clear()
+        if not script and self.script_loop:
+            script.extend(self.script_loop)
         while script and len(self.moves.pending) < 2 and sup.mode is Mode.ENABLED:
             try:
                 self.moves.push(script.popleft())
@@ -373,7 +382,8 @@ class Daemon:
             if st is not states[j]:
                 states[j] = st
                 level = EventLevel.ERROR if st is DriveState.FAULT else EventLevel.INFO
-                text = st.value if st is not DriveState.FAULT else f"{st.value}: {d.fault_reason}"
+                # the drive's name in the text: the events table reads on its own, whatever the column widths
+                text = f"{d.name}: {st.value}" + (f": {d.fault_reason}" if st is DriveState.FAULT else "")
                 self.sink.log_event(k, now_ns, self._drive_paths[j], text, level)
 
     def _publish(self, k: int) -> None:
@@ -400,8 +410,12 @@ class Daemon:
 
     def begin_controlled_stop(self, reason: str = "stop") -> None:
         """SIGINT/SIGTERM: stop the motion (minimum-time stop), then the loop ends and drives disable."""
-        if not self.controlled_stop:
+        # (the demo's finish_script() has already set controlled_stop: a stop request must still cut
+        # the script and stop the motion, once)
+        if not self.stop_requested:
+            self.stop_requested = True
             self.controlled_stop = True
+            self.script_loop = ()
             self.script.clear()
             self.commands.append(CtlRequest(CtlCommand.STOP))
 

@@ -10,6 +10,9 @@ from rmtc_hil.app.compose import build_system
 from rmtc_hil.app.output import info, print_json
 from rmtc_hil.config.system import load_system, packaged_config
 
+#: with --loop --duration D: the run may go on for up to this long after D, for the last move to settle
+LOOP_GRACE_S = 10.0
+
 
 def run(args: argparse.Namespace) -> int:
     path = args.config or str(packaged_config("demo.yaml"))
@@ -19,15 +22,24 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.duration is not None:
         cfg = dataclasses.replace(cfg, script=dataclasses.replace(cfg.script, duration_s=args.duration))
-    info(f"rmtc-hil demo: {cfg.drives.protocol.value} dual stage on virtual bus {cfg.drives.channel!r}, "
-         f"{len(cfg.script.moves_m) * cfg.script.repeat + cfg.script.random_moves} moves")
+    if args.loop:
+        cfg = dataclasses.replace(cfg, script=dataclasses.replace(cfg.script, loop=True))
+    n_moves = len(cfg.script.moves_m) * cfg.script.repeat + cfg.script.random_moves
+    s = cfg.script
+    plan = (f"{n_moves} moves" if not s.loop else
+            f"{n_moves} moves over and over, " + (f"for {s.duration_s:g} s" if s.duration_s else "until Ctrl-C"))
+    info(f"rmtc-hil demo: {cfg.drives.protocol.value} dual stage on virtual bus {cfg.drives.channel!r}, {plan}")
     t0 = time.monotonic()
     with build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="demo") as system:
         info(system.control_line())
         d = system.daemon
         d.finish_script()  # end when the scripted moves are done
         d.stop_on_fault = True
-        limit = cfg.script.duration_s if cfg.script.duration_s is not None else 120.0
+        limit: float | None = cfg.script.duration_s if cfg.script.duration_s is not None else 120.0
+        if cfg.script.loop:
+            # moves are queued until the duration (or Ctrl-C); the move in hand then finishes and settles
+            d.script_loop_until_s = cfg.script.duration_s
+            limit = None if cfg.script.duration_s is None else cfg.script.duration_s + LOOP_GRACE_S
         result = system.run(duration_s=limit)
         summary = d.summary()
         timing = system.loop.stats.summary()

@@ -228,33 +228,54 @@ def render_yaml(results: Mapping[str, Identification], source: str) -> str:
 
 
 def write_plot(
-    path: str | Path, recordings: Mapping[str, StageRecording], results: Mapping[str, Identification]
+    path: str | Path, recordings: Mapping[str, StageRecording], results: Mapping[str, Identification],
+    source: str = "",
 ) -> None:
+    """One column per stage: position measured vs model, the residual y − ŷ in µm (at a 99 % fit the
+    two curves lie on top of each other; the residual shows what is left), velocity, and u; the
+    fitted values with their 95 % intervals and the source file on the figure."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names = list(results)
-    fig, axes = plt.subplots(3, len(names), figsize=(7 * len(names), 8), sharex="col", squeeze=False)
+    fig, axes = plt.subplots(4, len(names), figsize=(7 * len(names), 10.5), sharex="col", squeeze=False,
+                             gridspec_kw={"height_ratios": [1.2, 1.0, 1.0, 0.7]})
     for j, name in enumerate(names):
         v = results[name].validation
+        f = results[name].fit
         t = v.t_s
         ax = axes[0][j]
         ax.plot(t, v.y_measured_m * 1e3, lw=0.8, label="measured")
-        ax.plot(t, v.y_model_m * 1e3, lw=0.8, ls="--", label=f"model (fit {v.fit_percent:.1f} %)")
+        ax.plot(t, v.y_model_m * 1e3, lw=0.8, ls="--", label=f"model (fit {v.fit_percent:.2f} %)")
         ax.set_ylabel("position [mm]")
         ax.set_title(f"{name}: measured vs identified model")
         ax.legend(loc="upper right", fontsize=8)
+        values = (f"H = {f.h:.6g} ± {f.ci95['h']:.2g}\nc = {f.c:.6g} ± {f.ci95['c']:.2g} V·s/m\n"
+                  f"C_f+ = {f.coulomb_pos_v:.4g} ± {f.ci95['coulomb_pos_v']:.2g} V\n"
+                  f"C_f− = {f.coulomb_neg_v:.4g} ± {f.ci95['coulomb_neg_v']:.2g} V  (95 %)")
+        ax.text(0.01, 0.97, values, transform=ax.transAxes, va="top", ha="left", fontsize=8, family="monospace",
+                bbox={"boxstyle": "round", "facecolor": "white", "alpha": 0.85, "edgecolor": "0.7"})
         ax = axes[1][j]
+        resid_um = (v.y_measured_m - v.y_model_m) * 1e6
+        ax.plot(t, resid_um, lw=0.6, color="tab:red")
+        ax.axhline(0.0, color="0.5", lw=0.6)
+        rms = float((resid_um**2).mean() ** 0.5) if len(resid_um) else 0.0
+        ax.set_ylabel("residual y − ŷ [µm]")
+        ax.set_title(f"residual: RMS {rms:.3g} µm, max |·| {float(abs(resid_um).max()) if len(resid_um) else 0:.3g} µm",
+                     fontsize=9)
+        ax = axes[2][j]
         ax.plot(t, v.v_measured_mps * 1e3, lw=0.8, label="measured (filtered)")
         ax.plot(t, v.v_model_mps * 1e3, lw=0.8, ls="--", label=f"model (fit {v.fit_percent_velocity:.1f} %)")
         ax.set_ylabel("velocity [mm/s]")
         ax.legend(loc="upper right", fontsize=8)
-        ax = axes[2][j]
+        ax = axes[3][j]
         ax.plot(t, v.u_v, lw=0.6, color="tab:gray")
         ax.set_ylabel("u [V] (applied)")
         ax.set_xlabel("t [s]")
+    if source:
+        fig.suptitle(f"rmtc-hil identify: {source}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -270,7 +291,7 @@ def _emit(args: argparse.Namespace, results: Mapping[str, Identification],
             raise UsageError(f"--out: cannot write {args.out}: {exc.strerror}") from None
     if args.plot:
         try:
-            write_plot(args.plot, recordings, results)
+            write_plot(args.plot, recordings, results, source)
         except OSError as exc:
             raise UsageError(f"--plot: cannot write {args.plot}: {exc.strerror}") from None
     if args.json:

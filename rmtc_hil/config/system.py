@@ -95,6 +95,7 @@ class ScriptConfig:
     random_moves: int = field_(0, ge=0, doc="extra random moves (seeded) within random_range_m")
     random_range_m: tuple[float, float] = (-0.05, 0.05)
     seed: int = field_(0, ge=0)
+    loop: bool = field_(False, doc="queue the moves again each time they are done, until the duration or a stop")
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ from rmtc_hil.edge.telemetry.channels import (
     SinkKind,
     drive_event_path,
     standard_channels,
-    um_path,
 )
+from rmtc_hil.edge.telemetry.layout import EntityLayout, per_cycle_channels, rerun_layout
 from rmtc_hil.edge.telemetry.sink import CycleRing, Event, MemorySink, NullSink, TelemetrySink
 
 # Rerun is imported on first use only (0.3 s here, much more in the vcan VM): the daemon's cycle and
@@ -70,6 +70,7 @@ __all__ = [
     "MONOTONIC_TIMELINE",
     "Channels",
     "CycleRing",
+    "EntityLayout",
     "Event",
     "EventLevel",
     "MemorySink",
@@ -84,8 +85,9 @@ __all__ = [
     "log_simulation",
     "logged_paths",
     "open_sink",
+    "per_cycle_channels",
     "read_rrd",
+    "rerun_layout",
     "standard_channels",
-    "um_path",
     "viewer_url",
 ]

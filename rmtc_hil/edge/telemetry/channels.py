@@ -41,7 +41,7 @@ STAGE_CHANNELS: tuple[str, ...] = (
     "u_feedback_v",  # PD / feedback part
     "psi_hat_v",  # perturbation estimate (RPC / PO)
     "u_ff_v",  # model feed-forward from the MTT
-    "u_nmc_v",  # nonlinear mode compensation (fine stage)
+    "u_nmc_v",  # null-motion control input (both stages)
     "u_limit_pos_v",  # +saturation limit (constant series; the producer writes the configured value)
     "u_limit_neg_v",  # -saturation limit
 )
@@ -68,20 +68,6 @@ META_PATH = "meta"
 EVENTS_FAULTS = "events/faults"
 EVENTS_BUS = "events/bus"
 EVENTS_DRIVE_PREFIX = "events/drive/"
-# Every channel whose path ends in this suffix is also written scaled to micrometres
-# (``.../error_um``) by the Rerun sink, so the plots show errors in µm.
-UM_SUFFIX_IN = "error_m"
-UM_SUFFIX_OUT = "error_um"
-UM_PER_M = 1e6
-
-
-def um_path(path: str) -> str | None:
-    """The derived micrometre path for an error channel (``x/error_m`` -> ``x/error_um``), else None."""
-    if path.endswith(UM_SUFFIX_IN):
-        return path[: -len(UM_SUFFIX_IN)] + UM_SUFFIX_OUT
-    return None
-
-
 def _check_path(path: str) -> None:
     if not path or path.startswith("/") or path.endswith("/") or "//" in path or any(c.isspace() for c in path):
         raise TelemetryError(f"channel path {path!r}: expected a relative entity path like 'coarse/position_m'")

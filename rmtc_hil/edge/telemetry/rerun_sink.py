@@ -40,12 +40,11 @@ from rmtc_hil.edge.telemetry.channels import (
     EVENTS_BUS,
     EVENTS_FAULTS,
     META_PATH,
-    UM_PER_M,
     Channels,
     EventLevel,
     SinkKind,
-    um_path,
 )
+from rmtc_hil.edge.telemetry.layout import LAYOUT_PATH, EntityLayout, parse_layout_json, rerun_layout
 from rmtc_hil.edge.telemetry.sink import (
     DEFAULT_CAPACITY,
     DEFAULT_EVENT_CAPACITY,
@@ -75,27 +74,6 @@ WINDOW_BUDGET_NS = 150_000
 _IDLE_PERIODS = 20  # no log_cycle for this many periods: the producer is idle, no windows to hit
 _monotonic_ns = time.monotonic_ns
 _SCALARS_DESCRIPTOR = next(iter(rr.Scalars.columns(scalars=[0.0]))).component_descriptor()
-
-_RED = (220, 40, 40, 255)
-_GREY = (150, 150, 150, 255)
-# One colour per role, so that a plot's series are told apart at a glance (Rerun would otherwise pick
-# colours from the entity-path hash, often alike).
-_STAGE_COLORS = {"endpoint": (0, 200, 255, 255), "coarse": (90, 140, 255, 255), "fine": (255, 110, 200, 255)}
-_LEAF_COLORS = {
-    "u_v": (235, 235, 235, 255),
-    "u_feedback_v": (90, 140, 255, 255),
-    "psi_hat_v": (255, 150, 40, 255),
-    "u_ff_v": (80, 200, 120, 255),
-    "u_nmc_v": (180, 110, 255, 255),
-    "stroke_m": (0, 200, 255, 255),
-    "lateness_s": (240, 200, 40, 255),
-    "compute_s": (80, 200, 120, 255),
-    "latency_s": (90, 140, 255, 255),
-    "overruns": (240, 200, 40, 255),
-    "dropped": (255, 110, 200, 255),
-    "events_dropped": (90, 140, 255, 255),
-}
-
 
 # --------------------------------------------------------------------------------------------
 # Columns built straight from numpy (rr.Scalars.columns costs ~35 µs of validation per call;
@@ -134,89 +112,68 @@ def _indexes(k: I64, t_rel_ns: I64) -> list[_Index]:
     ]
 
 
-def _offsets(n: int) -> pa.Array:
-    return pa.array(np.arange(n + 1, dtype=np.int32), type=pa.int32())
+def _offsets(n: int, per_row: int = 1) -> pa.Array:
+    return pa.array(np.arange(n + 1, dtype=np.int32) * per_row, type=pa.int32())
 
 
 # --------------------------------------------------------------------------------------------
 # Blueprint
-def _present(paths: Iterable[str], candidates: Sequence[str]) -> list[str]:
-    have = set(paths)
-    return [c for c in candidates if c in have]
-
-
-def _stage_prefixes(channels: Channels) -> list[str]:
-    return [s for s in ("coarse", "fine") if any(p.startswith(s + "/") for p in channels.paths)]
+#: the sink's own counters: one entity, two series, sampled at the last cycle of each batch
+DROPPED_LAYOUT = EntityLayout(DROPPED_PATH, (DROPPED_PATH, EVENTS_DROPPED_PATH), (),
+                              ("samples dropped", "events dropped"), 1.0, False,
+                              ((255, 110, 200, 255), (90, 140, 255, 255)), (1.2, 1.2))
 
 
 def logged_paths(channels: Channels) -> list[str]:
-    """Every scalar entity the Rerun sink writes for ``channels`` (channels + µm copies + counters)."""
-    out = list(channels.paths)
-    out += [u for u in (um_path(p) for p in channels.paths) if u is not None]
-    out += [DROPPED_PATH, EVENTS_DROPPED_PATH]
-    return out
+    """Every scalar entity the Rerun sink writes for ``channels`` (:func:`rerun_layout` + the counters)."""
+    return [e.entity for e in rerun_layout(channels)] + [DROPPED_PATH]
 
 
 def default_blueprint(channels: Channels) -> rrb.Blueprint:
-    """End point vs MTT, errors in µm, control efforts with saturation limits, fine stroke with
-    ±R, loop timing, events and metadata. Views only list entities that the schema has."""
-    paths = logged_paths(channels)
-    plots: list[rrb.View] = []
+    """End point in mm beside its error in µm, each stage's effort with its saturation limits, the
+    fine stroke in µm against ±R, loop timing in µs, counters, events and metadata. Views only list
+    entities that the layout has; the fine stage's error (the end point's, by definition) is not
+    drawn twice."""
+    have = set(logged_paths(channels))
 
-    def ts(name: str, contents: list[str]) -> None:
-        if contents:
-            plots.append(
-                rrb.TimeSeriesView(
-                    name=name,
-                    origin="/",
-                    contents=["/" + c for c in contents],
-                    plot_legend=rrb.Corner2D.RightBottom,
-                )
-            )
+    def ts(name: str, contents: list[str], corner: Any = rrb.Corner2D.RightBottom) -> rrb.View | None:
+        present = [c for c in contents if c in have]
+        if not present:
+            return None
+        return rrb.TimeSeriesView(name=name, origin="/", contents=["/" + c for c in present],
+                                  plot_legend=rrb.PlotLegend(corner=corner, visible=True))
 
-    ts("End point vs MTT (m)", _present(paths, ["endpoint/reference_m", "endpoint/position_m"]))
-    # (the fine stage's error, reference - y1 - y2, is the end point's: drawn on top of it)
-    ts("Tracking errors (µm)", _present(paths, ["endpoint/error_um", "coarse/error_um", "fine/error_um"]))
-    for s in _stage_prefixes(channels):
-        efforts = ["u_v", "u_feedback_v", "psi_hat_v", "u_ff_v", "u_nmc_v", "u_limit_pos_v", "u_limit_neg_v"]
-        ts(f"{s.capitalize()} control effort (V)", _present(paths, [f"{s}/{e}" for e in efforts]))
-    ts(
-        "Fine stroke (m), limits ±R",
-        _present(paths, ["fine/stroke_m", "fine/stroke_limit_pos_m", "fine/stroke_limit_neg_m"]),
-    )
-    ts("Loop timing (s)", _present(paths, ["loop/lateness_s", "loop/compute_s", "loop/latency_s"]))
-    ts("Overruns, dropped samples", _present(paths, ["loop/overruns", DROPPED_PATH, EVENTS_DROPPED_PATH]))
-    side = rrb.Vertical(
-        rrb.TextLogView(name="Events", origin="/events"),
+    top = [ts("End point (mm): MTT and measured", ["endpoint/position_mm"]),
+           ts("Tracking error (µm)", ["endpoint/error_um", "coarse/error_um"]),
+           ts("Fine stroke (µm) against ±R", ["fine/stroke_um", "fine/stroke_limit_um"], rrb.Corner2D.RightTop)]
+    middle = [ts(f"{s.capitalize()} control effort (V)", [f"{s}/effort_v", f"{s}/u_limit_v"], rrb.Corner2D.RightTop)
+              for s in ("coarse", "fine")]
+    middle.append(ts("Loop timing (µs)", ["loop/timing_us"], rrb.Corner2D.RightTop))
+    bottom: list[rrb.View | None] = [
+        ts("Overruns, dropped samples", ["loop/overruns", DROPPED_PATH], rrb.Corner2D.LeftTop),
+        rrb.TextLogView(name="Events", origin="/events", columns=rrb.TextLogColumns(
+            timeline_columns=[rrb.components.TimelineColumn(timeline=CYCLE_TIMELINE, visible=True),
+                              rrb.components.TimelineColumn(timeline=MONOTONIC_TIMELINE, visible=False)],
+            text_log_columns=[rrb.components.TextLogColumn("loglevel", visible=True),
+                              rrb.components.TextLogColumn("body", visible=True),
+                              rrb.components.TextLogColumn("entitypath", visible=False)])),
         rrb.TextDocumentView(name="Run metadata", origin="/" + META_PATH),
-        row_shares=[2, 1],
-    )
-    grid = rrb.Grid(*plots, grid_columns=2)
+    ]
+    rows = [rrb.Horizontal(*[v for v in row if v is not None]) for row in (top, middle, bottom)]
     return rrb.Blueprint(
-        rrb.Horizontal(grid, side, column_shares=[4, 1]),
+        rrb.Vertical(*rows, row_shares=[1.0, 1.0, 0.9]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline=MONOTONIC_TIMELINE, state="collapsed"),
     )
 
 
-def _series_styles(channels: Channels) -> list[tuple[str, rr.SeriesLines]]:
-    """Static line styles: limits drawn thin, red (saturation, ±R); references grey."""
+def _series_styles(layout: Sequence[EntityLayout]) -> list[tuple[str, rr.SeriesLines]]:
+    """Static line styles and legend names of every entity, one entry per series."""
     out: list[tuple[str, rr.SeriesLines]] = []
-    for p in logged_paths(channels):
-        head, _, leaf = p.rpartition("/")
-        if "limit" in leaf:
-            out.append((p, rr.SeriesLines(colors=[_RED], widths=[1.0], names=[p])))
-        elif leaf == "reference_m":
-            out.append((p, rr.SeriesLines(colors=[_GREY], widths=[3.0], names=[p])))
-        elif leaf in ("position_m", "error_m", "error_um"):
-            color = _STAGE_COLORS.get(head.split("/", 1)[0], _GREY)
-            out.append((p, rr.SeriesLines(colors=[color], widths=[1.5], names=[p])))
-        elif leaf in _LEAF_COLORS:
-            width = 2.0 if leaf == "u_v" else 1.5
-            out.append((p, rr.SeriesLines(colors=[_LEAF_COLORS[leaf]], widths=[width], names=[p])))
-        else:
-            out.append((p, rr.SeriesLines(widths=[1.5], names=[p])))
+    for e in (*layout, DROPPED_LAYOUT):
+        colors = [c if c is not None else (200, 200, 200, 255) for c in e.colors]
+        out.append((e.entity, rr.SeriesLines(colors=colors, widths=list(e.widths), names=list(e.names))))
     return out
 
 
@@ -285,9 +242,10 @@ def _flat_meta(meta: Mapping[str, object], prefix: str = "") -> dict[str, object
 
 def _meta_markdown(meta: Mapping[str, object]) -> str:
     flat = _flat_meta(meta)
-    lines = ["# Run metadata", "", "| key | value |", "|---|---|"]
+    # a list, not a table: long values wrap instead of being cut at the column's edge
+    lines = ["## Run metadata", ""]
     for key, val in flat.items():
-        lines.append(f"| `{key}` | `{str(val).replace('|', '/')}` |")
+        lines.append(f"- **{key}**: {str(val).replace('*', '∗')}")
     lines += ["", "```json", json.dumps(flat, indent=1, default=str), "```"]
     return "\n".join(lines)
 
@@ -350,7 +308,7 @@ class RerunSink:
         self._t0_ns: int | None = None
         self._log_mono_ns = 0  # monotonic time of the last log_cycle call (the producer's idle window opens)
         self._period_ns = 1_000_000  # the producer's cycle period, estimated from the cycles' t_ns
-        self._um = [(i, u) for i, p in enumerate(channels.paths) if (u := um_path(p)) is not None]
+        self.layout = rerun_layout(channels)
         self._closed = False
         self._close_lock = threading.RLock()
         self._send_lock = threading.Lock()  # drain thread vs flush()/close()/log_batch
@@ -400,8 +358,11 @@ class RerunSink:
         self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
         if recording_name:
             self.rec.send_recording_name(recording_name)
-        for path, style in _series_styles(self.channels):
+        for path, style in _series_styles(self.layout):
             self.rec.log(path, style, static=True)
+        stored = {**{e.entity: e.as_json() for e in self.layout}, DROPPED_PATH: DROPPED_LAYOUT.as_json()}
+        self.rec.log(LAYOUT_PATH, rr.TextDocument(json.dumps(stored, ensure_ascii=False),
+                                                  media_type="application/json"), static=True)
 
     def _thread_main(
         self, app_id: str, url: str | None, spawn_viewer: bool, viewer_port: int, recording_name: str | None
@@ -517,30 +478,25 @@ class RerunSink:
             if 10_000 <= per <= 1_000_000_000:
                 self._period_ns = per
         idx = _indexes(batch.k, self._rel(batch.t_ns))
-        offs = _offsets(n)
-        cols = np.ascontiguousarray(batch.values.T)  # one contiguous row per channel
+        ends = np.unique(np.array([0, n - 1]))  # a constant series: the batch's first and last cycle
+        idx_ends = [_Index(i.timeline_name(), i.as_arrow_array().take(pa.array(ends))) for i in idx]
         rec = self.rec
-        for j, path in enumerate(self.channels.paths):
+        for e in self.layout:
             if yield_gil:
                 window = self._pace(window)
-            rr.send_columns(path, indexes=idx, columns=[_ScalarColumn(offs, cols[j])], recording=rec, strict=True)
-        for j, upath in self._um:
-            if yield_gil:
-                window = self._pace(window)
-            rr.send_columns(
-                upath, indexes=idx, columns=[_ScalarColumn(offs, cols[j] * UM_PER_M)], recording=rec, strict=True
-            )
+            block = batch.values[:, e.indices] if e.per_cycle else batch.values[ends][:, e.indices]
+            if e.scale != 1.0:
+                block = block * e.scale
+            col = _ScalarColumn(_offsets(block.shape[0], len(e.indices)), np.ascontiguousarray(block).ravel())
+            rr.send_columns(e.entity, indexes=idx if e.per_cycle else idx_ends, columns=[col], recording=rec,
+                            strict=True)
         if yield_gil:
             self._pace(window)
         last = [_Index(i.timeline_name(), i.as_arrow_array()[n - 1 : n]) for i in idx]
-        one = _offsets(1)
         rr.send_columns(
-            DROPPED_PATH, indexes=last, columns=[_ScalarColumn(one, np.array([float(self._ring.dropped)]))],
+            DROPPED_PATH, indexes=last,
+            columns=[_ScalarColumn(_offsets(1, 2), np.array([float(self._ring.dropped), float(self._events.dropped)]))],
             recording=rec, strict=True,
-        )
-        rr.send_columns(
-            EVENTS_DROPPED_PATH, indexes=last,
-            columns=[_ScalarColumn(one, np.array([float(self._events.dropped)]))], recording=rec, strict=True,
         )
 
     def _send_events(self, events: list[Event]) -> None:
@@ -740,7 +696,11 @@ class TextEntry:
 
 @dataclass
 class RrdContents:
+    #: per channel path, in SI units, mapped back through the stored layout (``coarse/u_v``,
+    #: ``endpoint/error_m``, ``telemetry/dropped``); an entity without a layout entry as it is
     scalars: dict[str, ScalarSeries] = field(default_factory=dict)
+    #: per recorded entity as written (``coarse/effort_v``: values of shape (n, series))
+    entities: dict[str, ScalarSeries] = field(default_factory=dict)
     texts: dict[str, list[TextEntry]] = field(default_factory=dict)
     static_paths: set[str] = field(default_factory=set)
     #: static text documents by entity (the run metadata at ``meta``)
@@ -802,19 +762,36 @@ def read_rrd(path: str | os.PathLike[str]) -> RrdContents:
             else np.zeros_like(cyc)
         )
         if "Scalars:scalars" in names:
-            vals = np.array(_flat_values(rb.column("Scalars:scalars")), dtype=np.float64)
+            rows = rb.column("Scalars:scalars").to_pylist()
+            width = max((len(r) for r in rows if r), default=1)
+            vals = np.full((len(rows), width), np.nan)
+            for i, r in enumerate(rows):
+                if r:
+                    vals[i, : len(r)] = r
             parts.setdefault(ent, []).append((cyc, mono, vals))
         if "TextLog:text" in names:
             txt = _flat_values(rb.column("TextLog:text"))
             lvl = _flat_values(rb.column("TextLog:level")) if "TextLog:level" in names else [""] * len(txt)
             for i in range(len(txt)):
                 texts.setdefault(ent, []).append(TextEntry(int(cyc[i]), int(mono[i]), str(txt[i]), str(lvl[i])))
+    layout = parse_layout_json(out.static_texts[LAYOUT_PATH]) if LAYOUT_PATH in out.static_texts else {}
     for ent, ps in parts.items():
         c = np.concatenate([p[0] for p in ps])
         m = np.concatenate([p[1] for p in ps])
-        v = np.concatenate([p[2] for p in ps])
+        width = max(p[2].shape[1] for p in ps)
+        v = np.concatenate([np.pad(p[2], ((0, 0), (0, width - p[2].shape[1])), constant_values=np.nan) for p in ps])
         order = np.argsort(c, kind="stable")
-        out.scalars[ent] = ScalarSeries(c[order], m[order], v[order])
+        c, m, v = c[order], m[order], v[order]
+        out.entities[ent] = ScalarSeries(c, m, v)
+        spec = layout.get(ent)
+        chans = spec.get("channels") if spec is not None else None
+        if isinstance(chans, list) and len(chans) == width and all(isinstance(x, str) for x in chans):
+            scale = spec.get("scale", 1.0) if spec is not None else 1.0
+            scale = float(scale) if isinstance(scale, int | float) and scale else 1.0
+            for j, ch in enumerate(chans):
+                out.scalars[ch] = ScalarSeries(c, m, v[:, j] / scale if scale != 1.0 else v[:, j].copy())
+        elif width == 1:
+            out.scalars[ent] = ScalarSeries(c, m, v[:, 0].copy())
     for ent, es in texts.items():
         out.texts[ent] = sorted(es, key=lambda e: e.cycle)
     return out
