@@ -11,10 +11,11 @@ import argparse
 import importlib
 import math
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 
 from rmtc_hil import __version__
-from rmtc_hil.errors import RmtcError
+from rmtc_hil.errors import RmtcError, StopRequested
 
 
 class _Parser(argparse.ArgumentParser):
@@ -119,11 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", metavar="CONFIG")
     p.add_argument("--socket", default=None, metavar="PATH", help="control socket path")
     p.add_argument("--duration", type=positive_float, default=None, help="stop after S seconds")
+    p.add_argument("--clear-faults", action="store_true",
+                   help="clear a fault a drive is in at start-up (logged); without it such a drive is an error")
     _add_rerun(p)
     p.set_defaults(module="run")
 
     p = sub.add_parser("demo", help="daemon + emulator in one process on an in-process bus")
     p.add_argument("--duration", type=positive_float, default=None, help="seconds of moves")
+    p.add_argument("--clear-faults", action="store_true",
+                   help="clear a fault a drive is in at start-up (logged); without it such a drive is an error")
     p.add_argument("--loop", action="store_true",
                    help="keep moving (the scripted moves over and over) until Ctrl-C or --duration: to watch "
                         "live with --viewer or --connect")
@@ -167,12 +172,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from rmtc_hil.edge.signals import install_stop_signals
+
+    restore: Callable[[], None] = lambda: None  # noqa: E731
+    if threading.current_thread() is threading.main_thread():
+        # first: a stop signal from here on is a controlled stop, never a kill with drives enabled
+        restore = install_stop_signals()
+    try:
+        return _main(argv)
+    finally:
+        restore()
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         module = importlib.import_module(f"rmtc_hil.app.{args.module}")
         rc: int = module.run(args)
         return rc
+    except StopRequested as exc:
+        print(f"rmtc-hil {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_code
     except RmtcError as exc:
         print(f"rmtc-hil {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -88,3 +88,13 @@ class MoveRejected(RmtcError):
 
 class CtlError(RmtcError):
     """The control socket cannot be used (no daemon at the path, path in use, bad reply)."""
+
+
+class StopRequested(RmtcError):
+    """A stop signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT) arrived before the loop ran: start-up is
+    abandoned, and the exit path disables every drive it had touched. Exit status 128 + the signal."""
+
+    def __init__(self, signame: str, signum: int) -> None:
+        self.signame = signame
+        self.exit_code = 128 + signum
+        super().__init__(f"stopped by {signame} before the control loop started; every drive disabled")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -194,7 +195,7 @@ def test_no_daemon(sock_path: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(CtlError, match="no daemon at"):
         request(sock_path, {"cmd": "status"})
     with CtlServer(sock_path):
-        assert request(sock_path, {"cmd": "status"}) == {"ok": True, "cmd": "status"}
+        assert request(sock_path, {"cmd": "status"}) == {"ok": True, "cmd": "status", "starting": True}
         with pytest.raises(CtlError, match="already listening"):
             CtlServer(sock_path).start()
     assert not os.path.exists(sock_path)
@@ -220,11 +221,25 @@ def test_queue_full_is_refused_at_once(sock_path: str) -> None:
     """A loop that stopped draining: the first command times out (and stays withdrawn in the only
     slot), the next is refused at once instead of waiting."""
     with CtlServer(sock_path, reply_timeout_s=0.2, queue_size=1) as server:
-        assert request(sock_path, {"cmd": "stop"})["ok"] is False
+        assert request(sock_path, {"cmd": "clear"})["ok"] is False
         r = request(sock_path, {"cmd": "enable"})
         assert r == {"ok": False, "cmd": "enable",
                      "error": "command queue full (the control loop is not taking commands); try again"}
         assert server.poll() is None  # the withdrawn one is skipped, the refused one never queued
+        # stop and disable have their own queue: a full one never refuses them
+        got: list[dict[str, object]] = []
+        t = threading.Thread(target=lambda: got.append(request(sock_path, {"cmd": "disable"})))
+        t.start()
+        req = None
+        for _ in range(400):
+            req = server.poll()
+            if req is not None:
+                break
+            threading.Event().wait(0.005)
+        assert req is not None and req.cmd is CtlCommand.DISABLE
+        req.ok(mode="disabled")
+        t.join(5)
+        assert got == [{"ok": True, "cmd": "disable", "mode": "disabled"}]
 
 
 def test_loop_answers_from_its_thread(sock_path: str) -> None:
@@ -256,3 +271,194 @@ def test_default_socket_path(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) ->
     assert default_socket_path() == str(tmp_path / "rmtc-hil.sock")
     monkeypatch.delenv("XDG_RUNTIME_DIR")
     assert default_socket_path() == f"/tmp/rmtc-hil-{os.getuid()}.sock"
+
+
+# --------------------------------------------------------------------------- hostile and careless clients
+
+
+def _timed(path: str, obj: dict[str, object]) -> tuple[dict[str, object], float]:
+    t0 = time.monotonic()
+    r = request(path, obj, timeout_s=5.0)
+    return r, time.monotonic() - t0
+
+
+@pytest.mark.parametrize("payload", [b"[" * 3000 + b"\n", b'{"cmd": "move", "position_m": ' + b"9" * 400 + b"}\n",
+                                     b'{"cmd": "status", "x": ' + b'{"a": ' * 1000 + b"1" + b"}" * 1000 + b"}\n",
+                                     b'{"cmd": ' + b"[" * 2000 + b"\n", b"\xff\xfe\x00garbage\n"],
+                         ids=["deep-array", "huge-integer", "deep-field", "deep-cmd", "binary"])
+def test_a_hostile_line_is_answered_and_the_server_goes_on(sock_path: str, payload: bytes) -> None:
+    """Each of these killed the ctl thread for the rest of the run (RecursionError, OverflowError):
+    now one ok:false line each, and stop still gets through."""
+    with LoopDaemon(sock_path):
+        r = _raw(sock_path, payload)
+        assert r["ok"] is False and isinstance(r["error"], str) and "\n" not in r["error"]
+        assert len(str(r["error"])) < 400  # the message never repr-s the whole payload
+        for _ in range(3):
+            reply, dt = _timed(sock_path, {"cmd": "stop"})
+            assert reply["ok"] is True and dt < 1.0
+
+
+def test_status_and_stop_answer_beside_three_hostile_clients(sock_path: str) -> None:
+    """A trickler (one byte every 1.5 s), ten idle connections and a stream of bad lines, all at once:
+    status and stop answer within 1 s, every time; the trickler and the idle ones are dropped."""
+    with LoopDaemon(sock_path) as daemon:
+        stop = threading.Event()
+
+        def trickle() -> None:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+                s.connect(sock_path)
+                for ch in b'{"cmd": "status"':
+                    if stop.wait(1.5):
+                        return
+                    try:
+                        s.send(bytes([ch]))
+                    except OSError:
+                        return  # dropped by the server: its deadline
+
+        def bad_lines() -> None:
+            while not stop.is_set():
+                with contextlib.suppress(OSError, ValueError):
+                    _raw(sock_path, b"[" * 3000 + b"\n")
+
+        idle = []
+        for _ in range(10):
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.connect(sock_path)
+            idle.append(s)
+        threads = [threading.Thread(target=trickle, daemon=True), threading.Thread(target=bad_lines, daemon=True)]
+        for t in threads:
+            t.start()
+        try:
+            worst = 0.0
+            for i in range(20):
+                reply, dt = _timed(sock_path, {"cmd": "status" if i % 2 else "stop"})
+                assert reply["ok"] is True, reply
+                worst = max(worst, dt)
+                time.sleep(0.1)
+            assert worst < 1.0, worst
+            assert CtlCommand.STOP in daemon.taken
+        finally:
+            stop.set()
+            for s in idle:
+                s.close()
+            for t in threads:
+                t.join(5)
+
+
+def test_an_idle_connection_is_closed_after_its_first_line_deadline(sock_path: str) -> None:
+    from rmtc_hil.edge.ctl import FIRST_LINE_S
+
+    with CtlServer(sock_path), socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.connect(sock_path)
+        s.settimeout(FIRST_LINE_S + 3.0)
+        t0 = time.monotonic()
+        assert s.recv(10) == b""  # closed by the server
+        assert FIRST_LINE_S - 0.2 <= time.monotonic() - t0 < FIRST_LINE_S + 2.0
+
+
+def test_a_request_past_its_deadline_is_never_applied(sock_path: str) -> None:
+    """The client's give-up time travels with the request: late on arrival, refused; queued but not
+    taken in time, withdrawn and never seen by the loop."""
+    with CtlServer(sock_path, reply_timeout_s=0.5) as server:
+        r = _raw(sock_path, json.dumps({"cmd": "move", "position_m": 0.01,
+                                        "deadline_unix_s": time.time() - 1.0}).encode() + b"\n")
+        assert r["ok"] is False and str(r["error"]).startswith("expired")
+        assert server.poll() is None
+        # queued with a deadline 0.2 s ahead; the loop polls 0.3 s later: dropped, not applied
+        got: list[dict[str, object]] = []
+        t = threading.Thread(target=lambda: got.append(_raw(sock_path, json.dumps(
+            {"cmd": "enable", "deadline_unix_s": time.time() + 0.2}).encode() + b"\n")))
+        t.start()
+        time.sleep(0.3)
+        assert server.poll() is None
+        t.join(5)
+        assert got and got[0]["ok"] is False, got
+    # and the client sends its own deadline with every request
+    from rmtc_hil.edge.ctl import parse_request
+
+    req = parse_request(json.dumps({"cmd": "stop", "deadline_unix_s": time.time() + 5}))
+    assert req.deadline_unix_s is not None and not req.expired
+    with pytest.raises(CtlError, match="deadline_unix_s must be a finite number"):
+        parse_request('{"cmd": "stop", "deadline_unix_s": "soon"}')
+
+
+def test_two_servers_racing_for_one_stale_path(sock_path: str) -> None:
+    """Claiming is exclusive: of two servers started together on a stale path, exactly one wins
+    (it was 18 of 300 tries with two winners)."""
+    for _ in range(40):
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as stale:
+            stale.bind(sock_path)  # a dead daemon's file
+        servers = [CtlServer(sock_path), CtlServer(sock_path)]
+        results: list[object] = [None, None]
+        barrier = threading.Barrier(2)
+
+        def go(i: int, servers: list[CtlServer] = servers, results: list[object] = results,
+               barrier: threading.Barrier = barrier) -> None:
+            barrier.wait()
+            try:
+                servers[i].start()
+                results[i] = "ok"
+            except CtlError as exc:
+                results[i] = exc
+
+        ts = [threading.Thread(target=go, args=(i,)) for i in range(2)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join(10)
+        assert sorted(type(r).__name__ for r in results) == ["CtlError", "str"], results
+        assert request(sock_path, {"cmd": "status"})["ok"] is True
+        for srv in servers:
+            srv.close()
+        assert not os.path.exists(sock_path)
+
+
+def _server_sending(path: str, chunks: list[bytes], pause_s: float) -> threading.Thread:
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(path)
+    srv.listen(1)
+
+    def serve() -> None:
+        with srv:
+            conn, _ = srv.accept()
+            with conn:
+                conn.recv(65536)
+                for c in chunks:
+                    try:
+                        conn.sendall(c)
+                    except OSError:
+                        return
+                    time.sleep(pause_s)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    return t
+
+
+def test_the_client_has_an_overall_deadline_and_strict_replies(sock_path: str, capsys: pytest.CaptureFixture[str]
+                                                               ) -> None:
+    # a server that trickles its reply: the client gives up at its deadline, not after every byte
+    _server_sending(sock_path, [b"{"] + [b" "] * 100, 0.2)
+    t0 = time.monotonic()
+    with pytest.raises(CtlError, match="did not answer within 1 s"):
+        request(sock_path, {"cmd": "status"}, timeout_s=1.0)
+    assert time.monotonic() - t0 < 2.0
+    os.unlink(sock_path)
+    # a huge reply: bounded
+    from rmtc_hil.edge.ctl import MAX_REPLY
+
+    _server_sending(sock_path, [b'{"ok": true, "x": "' + b"a" * (MAX_REPLY + 10)], 0.0)
+    with pytest.raises(CtlError, match="larger than"):
+        request(sock_path, {"cmd": "status"})
+    os.unlink(sock_path)
+    # "ok": "false" is not a success, and a nested reply is a clean error
+    for body in (b'{"ok": "false", "cmd": "stop"}\n', b"[" * 5000 + b"\n"):
+        _server_sending(sock_path, [body], 0.0)
+        with pytest.raises(CtlError, match="bad reply"):
+            request(sock_path, {"cmd": "stop"})
+        os.unlink(sock_path)
+    # an error text with newlines prints as one line
+    _server_sending(sock_path, [b'{"ok": false, "cmd": "stop", "error": "line one\\nfake: ok\\r\\u001b[2J"}\n'], 0.0)
+    assert cli_main(["ctl", "stop", "--socket", sock_path]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "line one fake: ok" in err and "\x1b" not in err, err

@@ -147,7 +147,12 @@ def test_run_ctl_and_sigterm_controlled_stop(tmp_path: Path) -> None:
                                  capture_output=True, text=True, check=False, timeout=30)
             return dict(json.loads(out.stdout))
 
+        # the socket is claimed before the drives are touched: status says so until the loop runs
         status = ctl("status")
+        while "mode" not in status and time.monotonic() < deadline:
+            assert status["ok"] is True and status.get("starting") is True, status
+            time.sleep(0.1)
+            status = ctl("status")
         assert status["ok"] is True and status["mode"] == "enabled"
         beyond = ctl("move", "0.5")
         assert beyond["ok"] is False and "limit" in str(beyond["error"])

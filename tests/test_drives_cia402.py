@@ -102,12 +102,24 @@ def test_enable_walks_the_state_machine(rig: Rig) -> None:
     assert not fb.fault and fb.sequence > 0
 
 
-def test_enable_resets_a_fault_once(rig: Rig) -> None:
+def test_a_fault_at_start_up_is_refused_unless_the_operator_clears_it(rig: Rig) -> None:
+    """A drive already in FAULT: never reset implicitly (it was, with no event and no count)."""
     rig.drive.configure()
     rig.node.state = co.Cia402State.FAULT
-    rig.drive.enable(2.0)
+    with pytest.raises(DriveFault,
+                       match=r"in FAULT when enabling \(statusword 0x....\); not cleared: .*--clear-faults"):
+        rig.drive.enable(2.0)
+    assert 0x80 not in [cw for cw, _ in rig.node.rpdos]  # no fault reset was sent
+    assert rig.drive.cleared_at_start is None and rig.drive.state is not DriveState.ENABLED
+
+
+def test_enable_resets_a_fault_once_when_told_to(rig: Rig) -> None:
+    rig.drive.configure()
+    rig.node.state = co.Cia402State.FAULT
+    rig.drive.enable(2.0, clear_faults=True)
     cws = [cw for cw, _ in rig.node.rpdos]
     assert 0x80 in cws and rig.drive.state is DriveState.ENABLED
+    assert rig.drive.cleared_at_start is not None and rig.drive.cleared_at_start.startswith("statusword 0x")
 
 
 def test_enable_fault_that_does_not_reset_is_a_drive_fault(rig: Rig) -> None:
@@ -115,7 +127,7 @@ def test_enable_fault_that_does_not_reset_is_a_drive_fault(rig: Rig) -> None:
     rig.node.stuck_fault = True
     rig.node.state = co.Cia402State.FAULT
     with pytest.raises(DriveFault, match="still in FAULT after a fault reset"):
-        rig.drive.enable(2.0)
+        rig.drive.enable(2.0, clear_faults=True)
     assert [cw for cw, _ in rig.node.rpdos].count(0x80) == 1  # exactly one reset attempt
 
 

@@ -58,9 +58,18 @@ def test_is_a_drive(rig: Rig) -> None:
     assert d.arbitration_ids() == (0x81, 0x89, 0x9C, 0x83)
 
 
+def test_an_axis_error_at_start_up_is_refused_unless_cleared(rig: Rig) -> None:
+    rig.axis.axis_error = 0x40  # left over from an earlier session
+    with pytest.raises(DriveFault, match=r"reports axis error 0x00000040 \(MISSING_INPUT\).* at start-up; not cleared"):
+        rig.drive.configure()
+    assert not any(isinstance(c, od.ClearErrors) for c in rig.axis.commands)
+    assert rig.drive.cleared_at_start is None
+
+
 def test_configure_and_enable(rig: Rig) -> None:
-    rig.axis.axis_error = 0x40  # left over: configure clears it
-    rig.drive.configure()
+    rig.axis.axis_error = 0x40  # left over: the operator said to clear it
+    rig.drive.configure(clear_faults=True)
+    assert rig.drive.cleared_at_start is not None and "MISSING_INPUT" in rig.drive.cleared_at_start
     kinds = [type(c) for c in rig.axis.commands]
     assert kinds[:2] == [od.ClearErrors, od.SetControllerMode]
     mode = rig.axis.commands[1]

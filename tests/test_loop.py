@@ -19,9 +19,9 @@ from rmtc_hil.edge.loop import (
     Pacer,
     SimClock,
     measure_floor,
-    stop_on_signals,
 )
 from rmtc_hil.edge.rt import configure_from, configure_realtime, demote_current_thread
+from rmtc_hil.edge.signals import stop_on_signals
 from rmtc_hil.errors import ConfigError
 
 P = 1_000_000  # 1 ms

@@ -103,6 +103,25 @@ def test_position_limit_trips_and_latches() -> None:
     _assert_latched(sup, h, FaultReason.POSITION_LIMIT)
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_position_trips(bad: float) -> None:
+    """A NaN compares false with every limit: it was accepted as fresh feedback inside them."""
+    sup, h = _enabled()
+    h.cycle(pos=(bad, 0.0), u=(1.0, 0.0))
+    assert sup.fault is FaultReason.NON_FINITE and f"coarse: encoder position {bad!r}" in sup.fault_message
+    _assert_latched(sup, h, FaultReason.NON_FINITE)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_a_non_finite_command_is_never_sent(bad: float) -> None:
+    """Supervisor.command(nan) returned NaN, even with a du/dt limit."""
+    sup, h = _enabled()
+    _, out = h.cycle(u=(bad, 0.0))
+    assert out == [0.0, 0.0] and sup.fault is FaultReason.NON_FINITE
+    assert "coarse: command" in sup.fault_message
+    _assert_latched(sup, h, FaultReason.NON_FINITE)
+
+
 def test_following_error_trips() -> None:
     sup, h = _enabled()
     sup.check_following(0.0105, 0.0100)

@@ -203,6 +203,10 @@ def test_sigterm_mid_move_leaves_a_complete_recording(tmp_path: Path) -> None:
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "the daemon never opened its control socket"
             time.sleep(0.05)
+        # the socket is claimed before the drives are enabled: wait for the loop's status
+        while "mode" not in ctl_request(sock, {"cmd": "status"}):
+            assert time.monotonic() < deadline, "the daemon never published a status"
+            time.sleep(0.05)
         reply = ctl_request(sock, {"cmd": "move", "position_m": 0.05})
         assert reply["ok"] is True, reply
         # the 0.05 m move takes ~0.22 s: signal once the end point is under way but far from the target

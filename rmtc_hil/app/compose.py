@@ -32,9 +32,10 @@ from rmtc_hil.core.plant import StageParams
 from rmtc_hil.core.safety import Supervisor
 from rmtc_hil.core.timing import DriveTiming
 from rmtc_hil.edge.drives.factory import DriveGroup, build_drive_group
-from rmtc_hil.edge.loop import Clock, FixedRateLoop, LoopResult, SimClock, SimStamp, stop_on_signals
+from rmtc_hil.edge.loop import Clock, FixedRateLoop, LoopResult, SimClock, SimStamp
 from rmtc_hil.edge.rt import configure_from
-from rmtc_hil.edge.telemetry import NullSink, TelemetrySink, standard_channels
+from rmtc_hil.edge.signals import stop_on_signals
+from rmtc_hil.edge.telemetry import EventLevel, NullSink, TelemetrySink, drive_event_path, standard_channels
 from rmtc_hil.errors import ConfigError, RmtcError
 
 
@@ -208,9 +209,11 @@ class System:
 
 
 def start_drives(
-    cfg: SystemConfig, closers: list[Callable[[], None]], *, with_emulator: bool | None = None
+    cfg: SystemConfig, closers: list[Callable[[], None]], *, with_emulator: bool | None = None,
+    clear_faults: bool = False,
 ) -> tuple[DriveGroup, Any]:
-    """Open the bus (and the config's in-process emulator), configure and enable the drives.
+    """Open the bus (and the config's in-process emulator), configure and enable the drives. A drive
+    already in a fault is an error (DriveFault, nothing enabled) unless ``clear_faults``.
 
     Appends to ``closers`` what must be undone (in reverse order: disable, close the bus, close the
     emulator). The emulator runs on its own thread during start-up, answering NMT/SDO/402; hand it
@@ -229,8 +232,8 @@ def start_drives(
     group = build_drive_group(cfg.drives)
     closers.append(group.close)
     closers.append(group.disable)
-    group.configure()
-    group.enable()
+    group.configure(clear_faults=clear_faults)
+    group.enable(clear_faults=clear_faults)
     return group, emulator
 
 
@@ -267,6 +270,7 @@ def build_system(
     with_emulator: bool | None = None,
     realtime: bool = True,
     source: str = "run",
+    clear_faults: bool = False,
 ) -> System:
     """Wire the system; on any failure everything opened so far is closed (drives disabled)."""
     closers: list[Callable[[], None]] = []
@@ -299,7 +303,13 @@ def build_system(
         moves = build_moves(cfg)
         sup = Supervisor(cfg.safety, cfg.loop.period_s)
         loop = FixedRateLoop.from_config(lambda k, t: None, cfg.loop, clock)
-        group, emulator = start_drives(cfg, closers, with_emulator=with_emulator)
+        group, emulator = start_drives(cfg, closers, with_emulator=with_emulator, clear_faults=clear_faults)
+        for d in group.drives:  # the operator cleared these: on the record, at cycle 0
+            if getattr(d, "cleared_at_start", None):
+                with contextlib.suppress(Exception):
+                    sink.log_event(0, time.monotonic_ns(), drive_event_path(d.name),
+                                   f"{d.name}: fault at start-up cleared (--clear-faults): {d.cleared_at_start}",
+                                   EventLevel.WARN)
         u_limits = (cfg.control.gains.u_max_v,) + ((cfg.control.fine.gains.u_max_v,) if cfg.control.fine else ())
         daemon = Daemon(
             group, law, moves, sup, sink, loop.stats,

@@ -14,7 +14,7 @@ from typing import Any
 
 from rmtc_hil.app.output import print_json
 from rmtc_hil.config.daemon import default_socket_path
-from rmtc_hil.edge.ctl import request
+from rmtc_hil.edge.ctl import one_line, request
 from rmtc_hil.errors import UsageError
 
 
@@ -41,9 +41,9 @@ def human_line(reply: Mapping[str, Any]) -> str:
         rest = ", ".join(f"{k} {_fmt(v)}" for k, v in reply.items() if k not in ("ok", "cmd"))
         return f"{cmd}: ok" + (f" ({rest})" if rest else "")
     parts = []
-    for key, label, unit in (
-        ("mode", "mode", ""), ("fault", "fault", ""), ("move_state", "move", ""), ("position_m", "at", " m"),
-        ("target_m", "target", " m"), ("queued", "queued", ""), ("cycles", "cycles", ""),
+    for key, label, unit in (  # the keys the daemon publishes (Daemon._publish)
+        ("mode", "mode", ""), ("fault", "fault", ""), ("endpoint_m", "at", " m"), ("target_m", "target", " m"),
+        ("moves_pending", "queued", ""), ("moves_completed", "moves done", ""), ("cycle", "cycle", ""),
         ("overruns", "overruns", ""),
     ):
         if key in reply and reply[key] is not None:
@@ -59,12 +59,13 @@ def human_line(reply: Mapping[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     path = args.socket or default_socket_path()
     reply = request(path, build_request(args.action, args.position))
-    ok = bool(reply.get("ok"))
+    ok = reply["ok"] is True
     if args.json:
         print_json(reply)
     elif ok:
-        print(human_line(reply))
+        print(one_line(human_line(reply), 2000))
     if not ok:
-        print(f"rmtc-hil ctl: {args.action} refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
+        print(f"rmtc-hil ctl: {args.action} refused: {one_line(reply.get('error', 'no reason given'))}",
+              file=sys.stderr)
         return 1
     return 0

@@ -448,6 +448,9 @@ class Daemon:
             "faults": self.faults + (1 if self.sup.mode is Mode.FAULT and self.faults == 0 else 0),
             "fault": self.sup.fault_text() if self.sup.fault is not None else None,
             "max_following_error_m": self.max_following_error_m,
+            #: faults the drives were in at start-up, cleared because the operator said so (--clear-faults)
+            "faults_cleared_at_start": {d.name: d.cleared_at_start for d in self.drives
+                                        if getattr(d, "cleared_at_start", None)},
         }
 
 

@@ -30,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
             f"{n_moves} moves over and over, " + (f"for {s.duration_s:g} s" if s.duration_s else "until Ctrl-C"))
     info(f"rmtc-hil demo: {cfg.drives.protocol.value} dual stage on virtual bus {cfg.drives.channel!r}, {plan}")
     t0 = time.monotonic()
-    with build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="demo") as system:
+    with build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="demo",
+                      clear_faults=args.clear_faults) as system:
         info(system.control_line())
         d = system.daemon
         d.finish_script()  # end when the scripted moves are done
@@ -58,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         "stop_reason": result.stop_reason,
         "wall_s": round(wall, 3),
         "loop_analysis": loop_analysis,
+        "faults_cleared_at_start": summary["faults_cleared_at_start"],
     }
     if args.json:
         print_json(out)

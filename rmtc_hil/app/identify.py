@@ -523,7 +523,8 @@ def excite_stage(
     travel: float | None = None,
 ) -> tuple[StageRecording, float]:
     """Run one stage's experiment on an enabled drive group; returns the record and its u limit."""
-    from rmtc_hil.edge.loop import FixedRateLoop, stop_on_signals
+    from rmtc_hil.edge.loop import FixedRateLoop
+    from rmtc_hil.edge.signals import stop_on_signals
 
     period = cfg.loop.period_s
     # Where is the stage now? Take a few cycles holding everything with zero torque.

@@ -21,13 +21,20 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_system(args.config)
     if args.socket:
         cfg = dataclasses.replace(cfg, ctl=dataclasses.replace(cfg.ctl, socket_path=args.socket))
-    system = build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="run")
+    # the control socket is claimed before any drive is touched: a second `run` on the same socket is
+    # refused here, without configuring or enabling the drives the first one is running
+    server = CtlServer(cfg.ctl.resolved_socket_path(), queue_size=cfg.ctl.queue_size, ready=False).start()
+    try:
+        system = build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="run",
+                              clear_faults=args.clear_faults)
+    except BaseException:
+        server.close()
+        raise
     with system:
-        server = CtlServer(cfg.ctl.resolved_socket_path(), queue_size=cfg.ctl.queue_size,
-                           status_extra=system.loop.stats.summary)
+        server.status_extra = system.loop.stats.summary
         system._closers.append(server.close)
-        server.start()
         system.daemon.ctl = server
+        server.ready = True
         info(f"rmtc-hil run: {cfg.drives.protocol.value} on {cfg.drives.interface.value}:{cfg.drives.channel}, "
              f"{len(cfg.drives.axes)} axes, control socket {server.path}")
         info(system.control_line())

@@ -83,7 +83,7 @@ def _check_bounds(value: Any, meta: Mapping[str, Any], key: str, file: str | Non
     ):
         bound = meta.get(name)
         if bound is not None and not op(value, bound):
-            raise ConfigError(f"got {value!r}, expected a value {word} {bound}", file=file, key=key)
+            raise ConfigError(f"got {_short(value)}, expected a value {word} {bound}", file=file, key=key)
 
 
 def _convert(tp: Any, value: Any, key: str, file: str | None) -> Any:
@@ -106,41 +106,41 @@ def _convert(tp: Any, value: Any, key: str, file: str | None) -> Any:
                 return _convert(arg, value, key, file)
             except ConfigError as exc:
                 errors.append(exc)
-        raise ConfigError(f"got {value!r}, expected {_describe(tp)}", file=file, key=key)
+        raise ConfigError(f"got {_short(value)}, expected {_describe(tp)}", file=file, key=key)
     if origin is typing.Literal:
         if value in get_args(tp):
             return value
-        raise ConfigError(f"got {value!r}, expected {_describe(tp)}", file=file, key=key)
+        raise ConfigError(f"got {_short(value)}, expected {_describe(tp)}", file=file, key=key)
     if tp is Any:
         return value
     if tp is bool:
         if isinstance(value, bool):
             return value
-        raise ConfigError(f"got {value!r}, expected true or false", file=file, key=key)
+        raise ConfigError(f"got {_short(value)}, expected true or false", file=file, key=key)
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
-        raise ConfigError(f"got {value!r}, expected an integer", file=file, key=key)
+        raise ConfigError(f"got {_short(value)}, expected an integer", file=file, key=key)
     if tp is float:
         if isinstance(value, int | float) and not isinstance(value, bool):
             fv = float(value)
             if not math.isfinite(fv):
-                raise ConfigError(f"got {value!r}, expected a finite number", file=file, key=key)
+                raise ConfigError(f"got {_short(value)}, expected a finite number", file=file, key=key)
             return fv
-        raise ConfigError(f"got {value!r}, expected a number", file=file, key=key)
+        raise ConfigError(f"got {_short(value)}, expected a number", file=file, key=key)
     if tp is str:
         if isinstance(value, str):
             return value
-        raise ConfigError(f"got {value!r}, expected a string", file=file, key=key)
+        raise ConfigError(f"got {_short(value)}, expected a string", file=file, key=key)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         for member in tp:
             if value == member.value or (isinstance(value, str) and value == member.name.lower()):
                 return member
-        raise ConfigError(f"got {value!r}, expected {_describe(tp)}", file=file, key=key)
+        raise ConfigError(f"got {_short(value)}, expected {_describe(tp)}", file=file, key=key)
     if origin is tuple:
         args = get_args(tp)
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"got {value!r}, expected a list", file=file, key=key)
+            raise ConfigError(f"got {_short(value)}, expected a list", file=file, key=key)
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(args[0], v, f"{key}[{i}]", file) for i, v in enumerate(value))
         if len(value) != len(args):
@@ -149,7 +149,7 @@ def _convert(tp: Any, value: Any, key: str, file: str | None) -> Any:
     if origin is dict:
         kt, vt = get_args(tp)
         if not isinstance(value, Mapping):
-            raise ConfigError(f"got {value!r}, expected a mapping", file=file, key=key)
+            raise ConfigError(f"got {_short(value)}, expected a mapping", file=file, key=key)
         return {
             _convert(kt, k, f"{key}.{k}", file): _convert(vt, v, f"{key}.{k}", file) for k, v in value.items()
         }
@@ -163,7 +163,7 @@ def build(cls: type[T], data: Any, *, file: str | None = None, prefix: str = "")
     if data is None:
         data = {}
     if not isinstance(data, Mapping):
-        raise ConfigError(f"got {data!r}, expected a mapping", file=file, key=prefix or None)
+        raise ConfigError(f"got {_short(data)}, expected a mapping", file=file, key=prefix or None)
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = [k for k in data if k not in fields]
@@ -171,7 +171,7 @@ def build(cls: type[T], data: Any, *, file: str | None = None, prefix: str = "")
         k = unknown[0]
         allowed = ", ".join(sorted(fields))
         raise ConfigError(
-            f"unknown key {k!r}; allowed here: {allowed}", file=file, key=f"{prefix}.{k}" if prefix else str(k)
+            f"unknown key {_short(k)}; allowed here: {allowed}", file=file, key=f"{prefix}.{k}" if prefix else str(k)
         )
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
@@ -200,22 +200,138 @@ def _keyed_error(msg: str, file: str | None, prefix: str) -> ConfigError:
     return ConfigError(msg, file=file, key=prefix or None)
 
 
+#: limits on a config file: its size, its nesting, and how many nodes its aliases may expand to
+MAX_CONFIG_BYTES = 1 << 20
+MAX_DEPTH = 32
+MAX_ALIAS_NODES = 10_000
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that refuses duplicate keys, deep nesting and alias expansion past a small budget."""
+
+    def __init__(self, stream: Any) -> None:
+        super().__init__(stream)
+        self._alias_nodes = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            anchor = event.anchor
+            node = self.anchors.get(anchor)
+            if node is not None:
+                self._alias_nodes += _count_nodes(node, MAX_ALIAS_NODES + 1)
+                if self._alias_nodes > MAX_ALIAS_NODES:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"aliases expand to more than {MAX_ALIAS_NODES} nodes (refused)", event.start_mark)
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                dup = key in seen
+            except TypeError:
+                continue  # an unhashable key: SafeLoader reports it
+            if dup:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {_short(key)} (the last one would silently win)", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def _count_nodes(node: Any, cap: int) -> int:
+    """Nodes under ``node`` (stops counting at ``cap``)."""
+    n, stack = 0, [node]
+    while stack and n < cap:
+        x = stack.pop()
+        n += 1
+        if isinstance(x, yaml.SequenceNode):
+            stack.extend(x.value)
+        elif isinstance(x, yaml.MappingNode):
+            for k, v in x.value:
+                stack.extend((k, v))
+    return n
+
+
+def _depth_ok(node: Any) -> bool:
+    stack = [(node, 1)]
+    while stack:
+        x, d = stack.pop()
+        if d > MAX_DEPTH:
+            return False
+        if isinstance(x, yaml.SequenceNode):
+            stack.extend((v, d + 1) for v in x.value)
+        elif isinstance(x, yaml.MappingNode):
+            stack.extend((v, d + 1) for _, v in x.value)
+    return True
+
+
+def _short(x: Any, n: int = 80) -> str:
+    """A repr cut to ``n`` characters, built from a cut value (never the whole of a huge one)."""
+    if isinstance(x, str):
+        text = repr(x[: n + 1])
+    elif isinstance(x, list | tuple | dict | set):
+        text = f"<a {type(x).__name__} of {len(x)} items>" if len(x) > 8 else repr(x)
+    else:
+        text = repr(x)
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
 def read_yaml(path: str | Path) -> Any:
-    """Read a YAML file; syntax errors and missing files become ConfigError naming the file."""
+    """Read a YAML config: a regular file of at most MAX_CONFIG_BYTES, UTF-8, no duplicate keys, at
+    most MAX_DEPTH levels, aliases within MAX_ALIAS_NODES. Every failure is a ConfigError naming the
+    file (a FIFO, /dev/zero or a 50 MB file is refused before it is read)."""
+    import os
+    import stat
+
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise ConfigError("file not found", file=str(p)) from None
     except OSError as exc:
         raise ConfigError(f"cannot read: {exc.strerror}", file=str(p)) from None
     try:
-        return yaml.safe_load(text)
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError("not a regular file (a config is a YAML file)", file=str(p))
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{st.st_size} bytes: larger than a config can be ({MAX_CONFIG_BYTES} bytes)",
+                              file=str(p))
+        with os.fdopen(fd, "rb", closefd=True) as fh:
+            fd = -1
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(f"cannot read: {exc.strerror}", file=str(p)) from None
+    finally:
+        if fd >= 0:
+            os.close(fd)
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"larger than a config can be ({MAX_CONFIG_BYTES} bytes)", file=str(p))
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not UTF-8 text (byte 0x{raw[exc.start]:02X} at offset {exc.start}); a config is a "
+                          "YAML text file", file=str(p)) from None
+    if "\x00" in text:
+        raise ConfigError("contains NUL bytes: not a text file", file=str(p))
+    try:
+        loader = _StrictLoader(text)
+        try:
+            node = loader.get_single_node()
+            if node is not None and not _depth_ok(node):
+                raise ConfigError(f"nested deeper than {MAX_DEPTH} levels", file=str(p))
+            return loader.construct_document(node) if node is not None else None
+        finally:
+            loader.dispose()
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError(f"invalid YAML: {where}{problem}", file=str(p)) from None
+        raise ConfigError(f"invalid YAML: {where}{_short(problem, 300)}", file=str(p)) from None
+    except RecursionError:
+        raise ConfigError(f"nested deeper than {MAX_DEPTH} levels", file=str(p)) from None
 
 
 def load(cls: type[T], path: str | Path) -> T:

@@ -11,6 +11,7 @@ validated into frozen dataclasses at start-up.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,6 +142,16 @@ class SystemConfig:
             raise ValueError(
                 f"emulator: period_s {self.emulator.period_s} differs from loop.period_s {self.loop.period_s}"
             )
+        # a scripted move outside the limits is an error here, not a move silently dropped at run time
+        lo, hi = self.safety.coarse.min_position_m, self.safety.coarse.max_position_m
+        for i, x in enumerate(self.script.moves_m):
+            if not (math.isfinite(x) and lo <= x <= hi):
+                raise ValueError(f"script: moves_m[{i}] = {x!r} m is outside the coarse limits [{lo}, {hi}] m "
+                                 "(safety.coarse.min_position_m / max_position_m)")
+        rlo, rhi = self.script.random_range_m
+        if self.script.random_moves and not (lo <= rlo < rhi <= hi):
+            raise ValueError(f"script: random_range_m [{rlo}, {rhi}] m must be an interval inside the coarse limits "
+                             f"[{lo}, {hi}] m")
 
 
 def load_system(path: str | Path) -> SystemConfig:

@@ -40,6 +40,7 @@ Trips latch the first :class:`FaultReason` and its message; later ones are only 
 from __future__ import annotations
 
 import enum
+import math
 from collections import deque
 from typing import NamedTuple
 
@@ -61,6 +62,7 @@ class FaultReason(enum.Enum):
     HEARTBEAT_LOST = "heartbeat_lost"
     BUS_OFF = "bus_off"
     ERROR_PASSIVE = "error_passive"
+    NON_FINITE = "non_finite"  #: a NaN or infinite position or command
     EXCEPTION = "exception"  #: the daemon caught an exception in its cycle
     EXTERNAL = "external"  #: any other caller-reported reason
 
@@ -245,6 +247,11 @@ class Supervisor:
         enabled = self.mode is Mode.ENABLED
         fresh = sequence != ax.last_seq and self.now_ns - rx_time_ns <= self.max_age_ns
         ax.last_seq = sequence
+        if fresh and not math.isfinite(position_m):
+            # a NaN compares false with every limit: it would pass as a position inside them
+            self.trip(FaultReason.NON_FINITE, f"{ax.name}: encoder position {position_m!r}")
+            self._update_hold()
+            return FrameStatus.TRIPPED
         if fresh:
             ax.seen = True
             ax.position = position_m
@@ -316,6 +323,9 @@ class Supervisor:
                 self.hold_cycles += 1
             return ax.held_u
         u = u_requested_v
+        if not math.isfinite(u):  # NaN passes every clamp (all comparisons false): never send it
+            self.trip(FaultReason.NON_FINITE, f"{ax.name}: command {u!r} V from the control law")
+            return 0.0
         if ax.range_action is RangeAction.CLAMP and (
             (ax.position >= ax.hi and u > 0.0) or (ax.position <= ax.lo and u < 0.0)
         ):

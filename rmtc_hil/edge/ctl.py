@@ -29,7 +29,19 @@ Daemon side::
     ...at exit: server.close()          # removes the socket file
 
 The socket file is created with permission 0600 (only its owner may connect); a stale file from a
-dead daemon is replaced, a live one is an error.
+dead daemon is replaced, a live one is an error. The path is claimed with an exclusive lock first
+(an abstract-namespace socket named after the path's real location: held while the server lives,
+released by the kernel if the process dies, no file), so two daemons started together cannot both
+take it.
+
+No client can break or block the server: each connection is served by its own thread (at most
+:data:`MAX_CONNECTIONS` at once; one more is told so and closed), must send its first line within
+:data:`FIRST_LINE_S` and has an overall deadline (:data:`CONNECTION_DEADLINE_S`, not a per-recv
+timeout), lines are bounded (:data:`MAX_LINE`),
+every exception becomes a one-line ``ok: false`` reply, and ``stop`` and ``disable`` go through a
+queue of their own that is never full. A request may carry ``deadline_unix_s`` (the client sends
+its own give-up time): one that arrives, or would be taken by the loop, after it is dropped, never
+applied late.
 """
 
 from __future__ import annotations
@@ -43,13 +55,20 @@ import queue
 import socket
 import stat
 import threading
+import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from typing import Any
 
 from rmtc_hil.edge.rt import demote_current_thread
 from rmtc_hil.errors import CtlError
 
-MAX_LINE = 4096
+MAX_LINE = 4096  #: bytes per request line
+MAX_CONNECTIONS = 32  #: connections served at once
+CONNECTION_DEADLINE_S = 10.0  #: a connection's whole life, however it trickles
+FIRST_LINE_S = 2.0  #: a connection that has not sent a whole request line by then is closed
+MAX_REPLY = 1 << 20  #: bytes the client reads at most
+_URGENT_MAX = 64
 
 
 class CtlCommand(enum.Enum):
@@ -68,11 +87,13 @@ _QUEUED, _TAKEN, _WITHDRAWN = 0, 1, 2
 class CtlRequest:
     """A command for the loop. The loop answers exactly once with :meth:`ok` or :meth:`fail`."""
 
-    __slots__ = ("_event", "_lock", "_state", "cmd", "position_m", "reply")
+    __slots__ = ("_event", "_lock", "_state", "cmd", "deadline_unix_s", "position_m", "reply")
 
-    def __init__(self, cmd: CtlCommand, position_m: float | None = None) -> None:
+    def __init__(self, cmd: CtlCommand, position_m: float | None = None,
+                 deadline_unix_s: float | None = None) -> None:
         self.cmd = cmd
         self.position_m = position_m
+        self.deadline_unix_s = deadline_unix_s  #: the client gives up then: not to be applied after it
         self.reply: dict[str, Any] | None = None
         self._event = threading.Event()
         self._lock = threading.Lock()
@@ -93,6 +114,10 @@ class CtlRequest:
                 return True
             return False
 
+    @property
+    def expired(self) -> bool:
+        return self.deadline_unix_s is not None and time.time() > self.deadline_unix_s
+
     def _withdraw(self) -> bool:
         with self._lock:
             if self._state == _QUEUED:
@@ -103,28 +128,66 @@ class CtlRequest:
 
 def parse_request(line: bytes | str) -> CtlRequest:
     """One request line -> :class:`CtlRequest`; :class:`CtlError` with the reply's error text otherwise."""
+    if len(line) > MAX_LINE:
+        raise CtlError(f"request line longer than {MAX_LINE} bytes")
     try:
         obj = json.loads(line)
     except (ValueError, UnicodeDecodeError) as exc:
         raise CtlError(f"malformed JSON: {exc}") from None
+    except RecursionError:
+        raise CtlError("malformed JSON: nested too deeply") from None
     if not isinstance(obj, dict):
         raise CtlError(f"expected a JSON object like {{\"cmd\": \"status\"}}, got {type(obj).__name__}")
     name = obj.get("cmd")
     try:
-        cmd = CtlCommand(name)
+        cmd = CtlCommand(name) if isinstance(name, str) else None
     except ValueError:
-        raise CtlError(f"unknown command {name!r}; expected one of {_NAMES}") from None
-    extra = set(obj) - {"cmd", "position_m"}
+        cmd = None
+    if cmd is None:
+        raise CtlError(f"unknown command {_short(name)}; expected one of {_NAMES}")
+    extra = set(obj) - {"cmd", "position_m", "deadline_unix_s"}
     if extra:
-        raise CtlError(f"unknown field(s) {sorted(extra)}; a request has cmd and (move) position_m")
+        names = sorted(str(k)[:40] for k in extra)
+        shown = repr(names[:5])[:-1] + (", …]" if len(names) > 5 else "]")
+        raise CtlError(f"unknown field(s) {shown}; a request has cmd, (move) position_m and optionally "
+                       "deadline_unix_s")
+    deadline = obj.get("deadline_unix_s")
+    if deadline is not None and (_number(deadline) is None):
+        raise CtlError(f"deadline_unix_s must be a finite number (seconds since the epoch), got {_short(deadline)}")
+    dl = _number(deadline) if deadline is not None else None
     pos = obj.get("position_m")
     if cmd is CtlCommand.MOVE:
-        if isinstance(pos, bool) or not isinstance(pos, int | float) or not math.isfinite(pos):
-            raise CtlError(f"move needs position_m, a finite number in metres, got {pos!r}")
-        return CtlRequest(cmd, float(pos))
+        value = _number(pos)
+        if value is None:
+            raise CtlError(f"move needs position_m, a finite number in metres, got {_short(pos)}")
+        return CtlRequest(cmd, value, dl)
     if pos is not None:
         raise CtlError(f"{cmd.value} takes no position_m")
-    return CtlRequest(cmd)
+    return CtlRequest(cmd, None, dl)
+
+
+def _number(x: Any) -> float | None:
+    """A finite float from a JSON number (not a bool; a 400-digit integer is not finite), else None."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return None
+    try:
+        v = float(x)
+    except OverflowError:
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _short(x: Any, n: int = 80) -> str:
+    """repr of ``x`` cut to ``n`` characters, built from a cut (a huge value is never repr-ed whole)."""
+    if isinstance(x, str):
+        text = repr(x[: n + 1])
+    elif isinstance(x, int) and not isinstance(x, bool) and x.bit_length() > 256:
+        text = f"<an integer of {x.bit_length()} bits>"
+    elif isinstance(x, list | dict):
+        text = f"<a JSON {'array' if isinstance(x, list) else 'object'} of {len(x)} items>"
+    else:
+        text = repr(x)
+    return text if len(text) <= n else text[: n - 1] + "…"
 
 
 class CtlServer:
@@ -138,14 +201,22 @@ class CtlServer:
         reply_timeout_s: float = 1.0,
         status_extra: Callable[[], Mapping[str, Any]] | None = None,
         avoid_cpus: tuple[int, ...] | None = None,
+        ready: bool = True,
     ) -> None:
         self.path = path
+        #: False while the daemon starts (socket claimed, drives not enabled yet): commands other
+        #: than status are refused at once with a clear reason instead of timing out
+        self.ready = ready
         self.reply_timeout_s = reply_timeout_s
         self.status_extra = status_extra
         self.avoid_cpus = avoid_cpus
         self._queue: queue.Queue[CtlRequest] = queue.Queue(maxsize=queue_size)
-        self._published: Mapping[str, Any] = {}
+        self._urgent: deque[CtlRequest] = deque()  # stop, disable: never refused for a full queue
+        self._urgent_lock = threading.Lock()
+        self._published: Mapping[str, Any] = {"starting": True}  # until the loop publishes
         self._sock: socket.socket | None = None
+        self._lock_sock: socket.socket | None = None
+        self._connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
         self._inode: int | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -156,21 +227,50 @@ class CtlServer:
 
     def start(self) -> CtlServer:
         """Bind the socket (0600) and start the server thread. :class:`CtlError` if the path is in use."""
-        self._claim_path()
+        if not self.path or "\0" in self.path:
+            raise CtlError(f"control socket path {self.path!r}: expected a file path")
+        self._lock_path()
+        try:
+            self._claim_path()
+        except BaseException:
+            self._release_lock()
+            raise
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             s.bind(self.path)
             os.chmod(self.path, 0o600)
-            s.listen(8)
+            s.listen(64)
             s.settimeout(0.1)
         except OSError as exc:
             s.close()
+            self._release_lock()
             raise CtlError(f"cannot listen at {self.path}: {exc.strerror or exc}") from None
         self._inode = os.stat(self.path).st_ino
         self._sock = s
         self._thread = threading.Thread(target=self._serve, name="rmtc-ctl", daemon=True)
         self._thread.start()
         return self
+
+    def _lock_path(self) -> None:
+        """Exclusive claim on the path (see the module docstring); :class:`CtlError` if held."""
+        real = os.path.realpath(self.path)
+        name = "\0rmtc-hil-ctl:" + real
+        if len(name.encode()) > 107:  # sun_path: hash a long path into the name
+            import hashlib
+
+            name = "\0rmtc-hil-ctl:" + hashlib.sha256(real.encode()).hexdigest()
+        lock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            lock.bind(name)
+        except OSError:
+            lock.close()
+            raise CtlError(f"a daemon is already listening at {self.path} (it holds the path's lock)") from None
+        self._lock_sock = lock
+
+    def _release_lock(self) -> None:
+        if self._lock_sock is not None:
+            self._lock_sock.close()
+            self._lock_sock = None
 
     def _claim_path(self) -> None:
         try:
@@ -202,12 +302,18 @@ class CtlServer:
             with contextlib.suppress(OSError):
                 if self._inode is not None and os.stat(self.path).st_ino == self._inode:
                     os.unlink(self.path)
+        self._release_lock()
         # anything still queued will never be answered by the loop
+        pending: list[CtlRequest] = []
+        with self._urgent_lock:
+            pending.extend(self._urgent)
+            self._urgent.clear()
         while True:
             try:
-                req = self._queue.get_nowait()
+                pending.append(self._queue.get_nowait())
             except queue.Empty:
                 break
+        for req in pending:
             if req._withdraw():
                 req.fail("daemon shutting down")
 
@@ -220,13 +326,22 @@ class CtlServer:
     # ----------------------------------------------------------------- the loop's side
 
     def poll(self) -> CtlRequest | None:
-        """The next command for the loop, or None; never blocks (withdrawn requests are skipped)."""
-        q = self._queue
+        """The next command for the loop, stop and disable first, or None; never blocks (withdrawn
+        requests are skipped, and so are expired ones: their client has given up)."""
         while True:
-            try:
-                req = q.get_nowait()
-            except queue.Empty:
-                return None
+            req: CtlRequest | None = None
+            if self._urgent:
+                with self._urgent_lock:
+                    req = self._urgent.popleft() if self._urgent else None
+            if req is None:
+                try:
+                    req = self._queue.get_nowait()
+                except queue.Empty:
+                    return None
+            if req.expired:
+                if req._withdraw():
+                    req.fail("expired: the client's deadline passed before the loop took it")
+                continue
             if req._take():
                 return req
 
@@ -249,21 +364,53 @@ class CtlServer:
                 if self._stop.is_set():
                     return
                 continue
+            if not self._connections.acquire(blocking=False):
+                self.errors += 1
+                with contextlib.suppress(OSError), conn:
+                    conn.settimeout(0.2)
+                    conn.sendall(self._encode({"ok": False, "error": f"too many connections (at most "
+                                                                      f"{MAX_CONNECTIONS}); try again"}) + b"\n")
+                continue
+            try:
+                threading.Thread(target=self._connection, args=(conn,), name="rmtc-ctl-conn", daemon=True).start()
+            except RuntimeError:  # cannot start a thread: answer here, briefly
+                self._connections.release()
+                conn.close()
+
+    def _connection(self, conn: socket.socket) -> None:
+        try:
             with conn:
                 self._handle(conn)
+        except Exception:  # never let a connection's failure reach the thread's top (nothing to answer to)
+            pass
+        finally:
+            self._connections.release()
 
     def _handle(self, conn: socket.socket) -> None:
-        conn.settimeout(2.0)
+        t0 = time.monotonic()
+        end = t0 + CONNECTION_DEADLINE_S
+        first_by = t0 + FIRST_LINE_S
+        answered = False
         buf = b""
         try:
             while not self._stop.is_set():
-                chunk = conn.recv(65536)
+                now = time.monotonic()
+                left = (end if answered else min(end, first_by)) - now
+                if left <= 0:
+                    return  # the connection's deadline (idle, or trickling): however slowly it sent
+                conn.settimeout(min(left, 0.5))
+                try:
+                    chunk = conn.recv(MAX_LINE + 1)
+                except TimeoutError:
+                    continue
                 if not chunk:
                     return
                 buf += chunk
                 while b"\n" in buf:
                     line, buf = buf.split(b"\n", 1)
                     if line.strip():
+                        answered = True
+                        conn.settimeout(max(0.1, end - time.monotonic()))
                         conn.sendall(self._answer(line) + b"\n")
                 if len(buf) > MAX_LINE:
                     self.errors += 1
@@ -274,26 +421,51 @@ class CtlServer:
             return  # the client went away or stalled
 
     def _answer(self, line: bytes) -> bytes:
+        """One reply line for one request line; never raises (an unexpected error is the reply)."""
         self.requests += 1
+        try:
+            return self._answer_checked(line)
+        except Exception as exc:
+            self.errors += 1
+            return self._encode({"ok": False, "error": f"internal error: {type(exc).__name__}: "
+                                                       f"{_short(str(exc), 200)}"})
+
+    def _answer_checked(self, line: bytes) -> bytes:
         try:
             req = parse_request(line)
         except CtlError as exc:
             self.errors += 1
             return self._encode({"ok": False, "error": str(exc)})
+        if req.expired:
+            self.errors += 1
+            return self._encode({"ok": False, "cmd": req.cmd.value,
+                                 "error": "expired: the request arrived after its deadline_unix_s; not applied"})
         if req.cmd is CtlCommand.STATUS:
             reply: dict[str, Any] = {"ok": True, "cmd": "status", **self._published}
             if self.status_extra is not None:
                 try:
                     reply.update(self.status_extra())
                 except Exception as exc:  # a status helper must not kill the server thread
-                    reply["status_extra_error"] = repr(exc)
+                    reply["status_extra_error"] = _short(repr(exc), 200)
             return self._encode(reply)
-        try:
-            self._queue.put_nowait(req)
-        except queue.Full:
+        if not self.ready:
             self.errors += 1
             return self._encode({"ok": False, "cmd": req.cmd.value,
-                                 "error": "command queue full (the control loop is not taking commands); try again"})
+                                 "error": "the daemon is starting (drives not enabled yet); try again when "
+                                          "`ctl status` shows a mode"})
+        if req.cmd in (CtlCommand.STOP, CtlCommand.DISABLE):
+            with self._urgent_lock:
+                if len(self._urgent) >= _URGENT_MAX:  # a flood: the loop takes one per cycle
+                    self._urgent.popleft()._withdraw()
+                self._urgent.append(req)
+        else:
+            try:
+                self._queue.put_nowait(req)
+            except queue.Full:
+                self.errors += 1
+                return self._encode({"ok": False, "cmd": req.cmd.value, "error": "command queue full (the control "
+                                                                                  "loop is not taking commands); "
+                                                                                  "try again"})
         if not req._event.wait(self.reply_timeout_s) and req._withdraw():
             self.errors += 1
             return self._encode({"ok": False, "cmd": req.cmd.value,
@@ -329,10 +501,15 @@ def _jsonable(obj: Any) -> Any:
 
 
 def request(path: str, obj: Mapping[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
-    """Send one request to the daemon at ``path`` and return its reply.
+    """Send one request to the daemon at ``path`` and return its reply, within ``timeout_s`` overall.
 
-    :class:`CtlError` ``no daemon at <path>`` when nothing listens there; ``bad reply ...`` when the
-    answer is not one JSON object."""
+    The request carries ``deadline_unix_s`` (now + ``timeout_s``): a daemon never applies it after
+    this client has given up. :class:`CtlError` ``no daemon at <path>`` when nothing listens there;
+    ``bad reply ...`` when the answer is not one JSON object with a boolean ``ok``, or is larger than
+    :data:`MAX_REPLY`; ``did not answer within`` on the deadline."""
+    end = time.monotonic() + timeout_s
+    msg = dict(obj)
+    msg.setdefault("deadline_unix_s", time.time() + timeout_s)
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout_s)
     try:
@@ -345,15 +522,21 @@ def request(path: str, obj: Mapping[str, Any], timeout_s: float = 5.0) -> dict[s
         except OSError as exc:
             raise CtlError(f"no daemon at {path} ({exc.strerror or exc})") from None
         try:
-            s.sendall(json.dumps(dict(obj)).encode() + b"\n")
+            s.sendall(json.dumps(msg).encode() + b"\n")
             buf = b""
             while b"\n" not in buf:
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError
+                s.settimeout(left)
                 chunk = s.recv(65536)
                 if not chunk:
                     break
                 buf += chunk
+                if len(buf) > MAX_REPLY:
+                    raise CtlError(f"bad reply from the daemon at {path}: larger than {MAX_REPLY} bytes")
         except TimeoutError:
-            raise CtlError(f"the daemon at {path} did not answer within {timeout_s} s") from None
+            raise CtlError(f"the daemon at {path} did not answer within {timeout_s:g} s") from None
         except OSError as exc:
             raise CtlError(f"lost the connection to the daemon at {path} ({exc.strerror or exc})") from None
     finally:
@@ -361,8 +544,14 @@ def request(path: str, obj: Mapping[str, Any], timeout_s: float = 5.0) -> dict[s
     line = buf.split(b"\n", 1)[0]
     try:
         reply = json.loads(line)
-    except ValueError:
+    except (ValueError, RecursionError):
         raise CtlError(f"bad reply from the daemon at {path}: {line[:200]!r}") from None
-    if not isinstance(reply, dict):
-        raise CtlError(f"bad reply from the daemon at {path}: {line[:200]!r}")
+    if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
+        raise CtlError(f"bad reply from the daemon at {path} (not an object with a boolean ok): {line[:200]!r}")
     return reply
+
+
+def one_line(text: Any, n: int = 500) -> str:
+    """Text from a daemon made safe to print as one line: control characters become spaces, cut to n."""
+    t = "".join(ch if ch.isprintable() else " " for ch in str(text)[: n + 1])
+    return t if len(t) <= n else t[: n - 1] + "…"

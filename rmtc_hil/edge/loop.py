@@ -35,13 +35,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
-import signal
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import FrameType
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -424,36 +421,6 @@ def measure_floor(seconds: float, cfg: LoopConfig, clock: Clock | None = None) -
 
 
 # --------------------------------------------------------------------------- signals
-
-
-def stop_on_signals(
-    on_first: Callable[[str], None],
-    on_second: Callable[[str], None] | None = None,
-    signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM),
-) -> Callable[[], None]:
-    """Install handlers: the first SIGINT/SIGTERM calls ``on_first(name)`` (e.g. begin a controlled
-    stop), a second one calls ``on_second(name)`` (e.g. ``loop.stop``; default: ``on_first`` again).
-
-    Only from the main thread (Python's rule); returns a function restoring the old handlers."""
-    if threading.current_thread() is not threading.main_thread():
-        raise RuntimeError("stop_on_signals must be called from the main thread")
-    seen = [0]
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        name = signal.Signals(signum).name
-        seen[0] += 1
-        if seen[0] == 1 or on_second is None:
-            on_first(name)
-        else:
-            on_second(name)
-
-    old = {s: signal.signal(s, handler) for s in signals}
-
-    def restore() -> None:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-    return restore
 
 
 def describe_clock(clock: Clock) -> str:

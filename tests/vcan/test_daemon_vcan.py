@@ -186,6 +186,13 @@ class Procs:
                 pytest.fail(f"the daemon exited ({c.proc.exitcode}) before opening its socket: {c.log.read_text()}")
             assert time.monotonic() < deadline, "the daemon did not open its control socket"
             time.sleep(0.1)
+        # the socket is claimed before the drives are touched: the loop runs once status has a mode
+        while "mode" not in ctl(sock, "status"):
+            rec.pump()
+            if not c.proc.is_alive():
+                pytest.fail(f"the daemon exited ({c.proc.exitcode}) during start-up: {c.log.read_text()}")
+            assert time.monotonic() < deadline, "the daemon did not start its loop"
+            time.sleep(0.1)
         return c
 
 

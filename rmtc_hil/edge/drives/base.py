@@ -41,6 +41,8 @@ class Feedback:
 class Drive(Protocol):
     name: str
     node_id: int
+    #: the fault the drive was in at start-up and that ``clear_faults`` cleared (None: there was none)
+    cleared_at_start: str | None
 
     @property
     def state(self) -> DriveState: ...
@@ -52,9 +54,13 @@ class Drive(Protocol):
         """Identifiers this drive consumes (the transport routes them to on_frame)."""
         ...
 
-    def configure(self) -> None: ...
+    def configure(self, clear_faults: bool = False) -> None:
+        """Bring the drive to a configured, disabled state. A fault it reports already is an error
+        (DriveFault) unless ``clear_faults``: clearing it is the operator's decision, and recorded
+        in :attr:`cleared_at_start`."""
+        ...
 
-    def enable(self, timeout_s: float = 1.0) -> None: ...
+    def enable(self, timeout_s: float = 1.0, clear_faults: bool = False) -> None: ...
 
     def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None: ...
 

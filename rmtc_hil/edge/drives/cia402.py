@@ -246,6 +246,7 @@ class Cia402Drive:
         self._rpdo_buf = bytearray(co.RPDO1_DLC)
         self._state = DriveState.UNCONFIGURED
         self._fault_reason: str | None = None
+        self.cleared_at_start: str | None = None
         # latest drive-side information
         self.statusword: int | None = None
         self.nmt_state: co.NmtState | None = None
@@ -351,8 +352,9 @@ class Cia402Drive:
             return f"invalid statusword 0x{sw:04X}"
 
     # --- start-up ----------------------------------------------------------------------------------
-    def configure(self) -> None:
-        """NMT + SDO set-up through canopen (see the module docstring); -> CONFIGURED."""
+    def configure(self, clear_faults: bool = False) -> None:
+        """NMT + SDO set-up through canopen (see the module docstring); -> CONFIGURED. A fault the
+        drive is in is seen (and refused or cleared, ``clear_faults``) by :meth:`enable`."""
         with self.master.sdo_session() as network:
             self._configure(network)
         # the loop's transport queued the configure-phase traffic (pre-op heartbeats, SDO):
@@ -492,11 +494,12 @@ class Cia402Drive:
         step = self.now_ns() + int(max(_ENABLE_STEP_S, 2 * self.options.cycle_period_s) * 1e9)
         return self.transport.receive_until(min(deadline_ns, step), lambda: self._seq != seq0)
 
-    def enable(self, timeout_s: float = 1.0) -> None:
-        """Walk the 402 state machine to OPERATION_ENABLED via RPDO1 (+ SYNC); one fault reset.
+    def enable(self, timeout_s: float = 1.0, clear_faults: bool = False) -> None:
+        """Walk the 402 state machine to OPERATION_ENABLED via RPDO1 (+ SYNC).
 
-        Raises DriveFault if the drive stays in FAULT after one fault reset, TimeoutError_ naming
-        the state it got stuck in, DriveError if not configured.
+        A drive found in FAULT is a DriveFault unless ``clear_faults`` (the operator's decision: then
+        one fault reset, recorded in :attr:`cleared_at_start`); DriveFault too if it stays in FAULT
+        after that reset, TimeoutError_ naming the state it got stuck in, DriveError if not configured.
         """
         if self._state is DriveState.UNCONFIGURED:
             raise DriveError(f"{self.name}: enable() before configure()")
@@ -511,6 +514,14 @@ class Cia402Drive:
             if state is co.Cia402State.OPERATION_ENABLED:
                 break
             if state is co.Cia402State.FAULT and not cw & co.CW_FAULT_RESET_BIT:
+                what = f"statusword 0x{self.statusword or 0:04X}{self._emcy_suffix()}"
+                if not clear_faults and resets == 0:
+                    raise DriveFault(
+                        f"{self.name} (node {self.node_id}): in FAULT when enabling ({what}); not cleared: find "
+                        "the cause, then start with --clear-faults (or `rmtc-hil ctl clear` on a running daemon)"
+                    )
+                if resets == 0:
+                    self.cleared_at_start = what
                 if resets >= 1:
                     raise DriveFault(
                         f"{self.name} (node {self.node_id}): still in FAULT after a fault reset "
@@ -618,14 +629,17 @@ class Cia402Drive:
             return
         deadline = self.now_ns() + int(timeout_s * 1e9)
         cw = 0
+        seq0 = self._seq  # judge by a status word sent after the clear began, not the cached one
         while True:
-            state = self.cia402_state
+            state = self.cia402_state if self._seq != seq0 else None
             hb_ok = (
                 self.last_heartbeat_ns is not None
                 and self.now_ns() - self.last_heartbeat_ns <= self.options.heartbeat_timeout_s * 1e9
             )
             if state is not None and state is not co.Cia402State.FAULT and not self.statusword_fault and hb_ok:
                 break
+            if state is None and self._seq == seq0 and self.cia402_state is co.Cia402State.FAULT:
+                state = co.Cia402State.FAULT
             if self.now_ns() >= deadline:
                 raise TimeoutError_(
                     f"{self.name} (node {self.node_id}): fault not cleared within {timeout_s} s: "

@@ -40,19 +40,21 @@ class DriveGroup:
     def __getitem__(self, name: str) -> Drive:
         return self._names[name]
 
-    def configure(self) -> None:
+    def configure(self, clear_faults: bool = False) -> None:
+        """Configure every drive; ``clear_faults``: a fault one reports already is cleared (the
+        operator's decision, recorded per drive in ``cleared_at_start``), not refused."""
         if self.master is not None:
             with self.master.sdo_session():  # one canopen session for all nodes
                 for d in self.drives:
-                    d.configure()
+                    d.configure(clear_faults=clear_faults)
         else:
             for d in self.drives:
-                d.configure()
+                d.configure(clear_faults=clear_faults)
 
-    def enable(self, timeout_s: float | None = None) -> None:
+    def enable(self, timeout_s: float | None = None, clear_faults: bool = False) -> None:
         t = self.config.enable_timeout_s if timeout_s is None else timeout_s
         for d in self.drives:
-            d.enable(t)
+            d.enable(t, clear_faults=clear_faults)
 
     def begin_cycle(self, now_ns: int) -> None:
         if self.master is not None:

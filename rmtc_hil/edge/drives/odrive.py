@@ -76,6 +76,7 @@ class ODriveDrive:
         self._torque_buf = bytearray(4)
         self._state = DriveState.UNCONFIGURED
         self._fault_reason: str | None = None
+        self.cleared_at_start: str | None = None
         self.heartbeat: od.Heartbeat | None = None
         self.last_heartbeat_ns: int | None = None
         self.heartbeat_seq = 0
@@ -152,12 +153,23 @@ class ODriveDrive:
         seq0 = self.heartbeat_seq
         return self.transport.receive_until(deadline_ns, lambda: self.heartbeat_seq != seq0)
 
-    def configure(self) -> None:
-        """Clear_Errors, Set_Controller_Mode(TORQUE_CONTROL, PASSTHROUGH), wait for a clean heartbeat."""
-        self._send(od.ClearErrors())
-        self._send(od.SetControllerMode(od.ControlMode.TORQUE_CONTROL, od.InputMode.PASSTHROUGH))
+    def configure(self, clear_faults: bool = False) -> None:
+        """First heartbeat: an axis error there is a DriveFault unless ``clear_faults`` (then
+        Clear_Errors, recorded in :attr:`cleared_at_start`); Set_Controller_Mode(TORQUE_CONTROL,
+        PASSTHROUGH); wait for a clean heartbeat."""
         timeout = self.options.configure_timeout_s
         deadline = self.now_ns() + int(timeout * 1e9)
+        if not self._wait_heartbeat(deadline):
+            raise TimeoutError_(f"{self.name}: ODrive node {self.node_id} not ready within {timeout} s (no heartbeat)")
+        hb0 = self.heartbeat
+        if hb0 is not None and hb0.axis_error:
+            what = f"axis error {odrive_error_text(hb0.axis_error)}, state {hb0.axis_state.name}"
+            if not clear_faults:
+                raise DriveFault(f"{self.name}: ODrive node {self.node_id} reports {what} at start-up; not cleared: "
+                                 "find the cause, then start with --clear-faults")
+            self.cleared_at_start = what
+            self._send(od.ClearErrors())
+        self._send(od.SetControllerMode(od.ControlMode.TORQUE_CONTROL, od.InputMode.PASSTHROUGH))
         while True:
             if not self._wait_heartbeat(deadline):
                 hb = self.heartbeat
@@ -170,13 +182,17 @@ class ODriveDrive:
         self._fault_reason = None
         self._supervise_from_ns = self.now_ns()
 
-    def enable(self, timeout_s: float = 1.0) -> None:
-        """Set_Axis_State(CLOSED_LOOP_CONTROL) and wait for the heartbeat to show it."""
+    def enable(self, timeout_s: float = 1.0, clear_faults: bool = False) -> None:
+        """Set_Axis_State(CLOSED_LOOP_CONTROL) and wait for the heartbeat to show it. A latched fault
+        is a DriveFault unless ``clear_faults`` (or an earlier :meth:`clear_fault`)."""
         if self._state is DriveState.UNCONFIGURED:
             raise DriveError(f"{self.name}: enable() before configure()")
         if self._state is DriveState.ENABLED:
             return
         if self._state is DriveState.FAULT:
+            if not clear_faults:
+                raise DriveFault(f"{self.name}: ODrive node {self.node_id} is faulted ({self._fault_reason}); not "
+                                 "cleared: `rmtc-hil ctl clear` first")
             self.clear_fault(timeout_s)
         deadline = self.now_ns() + int(timeout_s * 1e9)
         self._send(od.SetAxisState(od.AxisState.CLOSED_LOOP_CONTROL))

@@ -1,0 +1,124 @@
+"""Stop signals: SIGINT, SIGTERM, SIGHUP and SIGQUIT each mean a controlled stop, a second one an
+immediate one; before the loop runs, a signal abandons start-up through the exit path that disables
+every drive. Standard library only: the CLI installs this on its first line, before any heavy import.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable
+from types import FrameType
+
+from rmtc_hil.errors import StopRequested
+
+#: the signals that mean "stop": each is a controlled stop, a second one an immediate one
+STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+
+
+class _SignalRouter:
+    """Process-wide handlers for :data:`STOP_SIGNALS`, installed by the CLI on its first line.
+
+    Phases: *starting* (no loop yet): the first signal raises :class:`StopRequested` in the main
+    thread, which unwinds start-up through every ``finally``/closer (drives disabled, recording
+    closed); *running* (:func:`stop_on_signals` registered callbacks): the first signal calls
+    ``on_first``, every later one ``on_second``; *closing* (after the loop): signals are counted and
+    ignored, so the exit path (disable, summary, recording) is not cut short; a third one there
+    raises anyway (a way out of a hung exit)."""
+
+    def __init__(self) -> None:
+        self.installed = False
+        self.on_first: Callable[[str], None] | None = None
+        self.on_second: Callable[[str], None] | None = None
+        self.running_count = 0
+        self.closing_count = 0
+        self.closing = False
+        self.raised = False
+        self.received: list[str] = []
+
+    def handler(self, signum: int, frame: FrameType | None) -> None:
+        name = signal.Signals(signum).name
+        self.received.append(name)
+        if self.on_first is not None:
+            self.running_count += 1
+            if self.running_count == 1 or self.on_second is None:
+                self.on_first(name)
+            else:
+                self.on_second(name)
+            return
+        if self.closing:
+            self.closing_count += 1
+            if self.closing_count < 3:
+                return
+        if not self.raised or self.closing:
+            self.raised = True
+            raise StopRequested(name, signum)
+
+
+_ROUTER = _SignalRouter()
+
+
+def install_stop_signals() -> Callable[[], None]:
+    """Route :data:`STOP_SIGNALS` through the process-wide router (main thread). Returns a function
+    that puts the previous handlers back (the CLI calls it when ``main`` returns, so an in-process
+    caller such as a test keeps its own handlers)."""
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("install_stop_signals must be called from the main thread")
+    old = {s: signal.signal(s, _ROUTER.handler) for s in STOP_SIGNALS}
+    was_installed = _ROUTER.installed
+    _ROUTER.installed = True
+    _ROUTER.closing = False
+    _ROUTER.raised = False
+
+    def restore() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+        _ROUTER.installed = was_installed
+        _ROUTER.on_first = _ROUTER.on_second = None
+
+    return restore
+
+
+def stop_on_signals(
+    on_first: Callable[[str], None],
+    on_second: Callable[[str], None] | None = None,
+    signals: tuple[signal.Signals, ...] = STOP_SIGNALS,
+) -> Callable[[], None]:
+    """While the loop runs: the first stop signal calls ``on_first(name)`` (e.g. begin a controlled
+    stop), a second one ``on_second(name)`` (e.g. ``loop.stop``; default: ``on_first`` again).
+
+    With the CLI's router installed (:func:`install_stop_signals`) the callbacks are registered
+    there and the returned ``restore()`` moves it to its closing phase; otherwise handlers for
+    ``signals`` are installed here and ``restore()`` puts the old ones back. Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("stop_on_signals must be called from the main thread")
+    if _ROUTER.installed:
+        _ROUTER.on_first, _ROUTER.on_second = on_first, on_second
+        _ROUTER.running_count = 0
+        _ROUTER.closing = False
+
+        def leave() -> None:
+            _ROUTER.on_first = _ROUTER.on_second = None
+            _ROUTER.closing = True
+
+        return leave
+    seen = [0]
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        name = signal.Signals(signum).name
+        seen[0] += 1
+        if seen[0] == 1 or on_second is None:
+            on_first(name)
+        else:
+            on_second(name)
+
+    old = {s: signal.signal(s, handler) for s in signals}
+
+    def restore() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
+
+
+__all__ = ["STOP_SIGNALS", "install_stop_signals", "stop_on_signals"]

@@ -1,0 +1,87 @@
+"""Careless input that used to pass silently: refused with one line naming the file and the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rmtc_hil.config.system import load_system
+from rmtc_hil.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _demo_with(tmp_path: Path, **script: object) -> Path:
+    cfg = yaml.safe_load((REPO / "configs" / "demo.yaml").read_text(encoding="utf-8"))
+    cfg["script"].update(script)
+    p = tmp_path / "demo.yaml"
+    p.write_text(yaml.safe_dump(cfg), encoding="utf-8")
+    return p
+
+
+def test_a_scripted_move_outside_the_limits_is_refused_at_load(tmp_path: Path) -> None:
+    """It was dropped at run time, and the demo reported "3 moves"."""
+    with pytest.raises(ConfigError, match=r"demo.yaml: script: moves_m\[1\] = 0.5 m is outside the coarse limits "
+                                          r"\[-0.2, 0.2\] m"):
+        load_system(_demo_with(tmp_path, moves_m=[0.05, 0.5, 0.0]))
+    with pytest.raises(ConfigError, match=r"script: random_range_m \[-0.5, 0.05\] m must be an interval inside"):
+        load_system(_demo_with(tmp_path, random_moves=3, random_range_m=[-0.5, 0.05]))
+    assert load_system(_demo_with(tmp_path, moves_m=[0.2, -0.2])).script.moves_m == (0.2, -0.2)
+
+
+# --------------------------------------------------------------------------- config files
+
+
+def _write(tmp_path: Path, name: str, data: bytes) -> Path:
+    p = tmp_path / name
+    p.write_bytes(data)
+    return p
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    (b"\xff\xfe\x00\x01 binary", r"not UTF-8 text \(byte 0xFF at offset 0\)"),
+    (b"a: " + b"[" * 200 + b"]" * 200 + b"\n", r"nested deeper than 32 levels"),
+    (b"loop: {period_s: 0.001}\nloop: {period_s: 0.002}\n",
+     r"duplicate key 'loop' \(the last one would silently win\)"),
+    (b"a: 1\x00\n", r"NUL bytes"),
+], ids=["binary", "deep", "duplicate-key", "nul"])
+def test_a_bad_config_file_is_one_line(tmp_path: Path, data: bytes, message: str) -> None:
+    with pytest.raises(ConfigError, match=r"bad.yaml: .*" + message):
+        load_system(_write(tmp_path, "bad.yaml", data))
+
+
+def test_billion_laughs_is_refused_quickly(tmp_path: Path) -> None:
+    """It took 230 s and 5.9 GB (the error message repr-ed the expanded value)."""
+    import time
+
+    lines = ['a0: &a0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    for i in range(1, 10):
+        lines.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]")
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match=r"aliases expand to more than 10000 nodes"):
+        load_system(_write(tmp_path, "laughs.yaml", ("\n".join(lines) + "\n").encode()))
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_devices_fifos_and_huge_files_are_refused_before_reading(tmp_path: Path) -> None:
+    import os
+
+    for dev in ("/dev/zero", "/dev/urandom"):
+        with pytest.raises(ConfigError, match=rf"{dev}: not a regular file"):
+            load_system(dev)
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match=r"fifo.yaml: not a regular file"):
+        load_system(fifo)  # returned never: open() blocked on the FIFO
+    big = _write(tmp_path, "big.yaml", b"# " + b"x" * (2 << 20) + b"\n")
+    with pytest.raises(ConfigError, match=r"big.yaml: \d+ bytes: larger than a config can be"):
+        load_system(big)
+
+
+def test_error_messages_cut_a_huge_value(tmp_path: Path) -> None:
+    p = _write(tmp_path, "long.yaml", b"loop: {period_s: '" + b"x" * 100_000 + b"'}\n")
+    with pytest.raises(ConfigError) as info:
+        load_system(p)
+    assert len(str(info.value)) < 400 and "expected" in str(info.value)

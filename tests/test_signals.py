@@ -1,0 +1,122 @@
+"""Every way a process ends: SIGINT, SIGTERM, SIGHUP and SIGQUIT at start-up and mid-move, for `demo`
+and `run` (the daemon with its control socket). Each time the process exits by itself, the drives'
+last recorded state is disabled, the recording verifies, and no socket file or shared memory is left."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rmtc_hil.edge.signals import STOP_SIGNALS
+from rmtc_hil.edge.telemetry import drive_event_path, read_rrd
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
+
+
+def _shm() -> set[str]:
+    try:
+        return {n for n in os.listdir("/dev/shm") if n.startswith("psm_")}
+    except FileNotFoundError:
+        return set()
+
+
+def _start(argv: list[str]) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "rmtc_hil", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO)
+
+
+def _wait_for_control_line(proc: subprocess.Popen[str]) -> str:
+    assert proc.stderr is not None
+    seen = ""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen += line
+        if line.startswith("control:"):
+            return seen
+    raise AssertionError(f"no control line: {seen[-2000:]}")
+
+
+def _check_recording(rrd: Path, started: bool) -> None:
+    if not rrd.exists():
+        assert not started, "the loop ran but no recording was written"
+        return
+    rec = read_rrd(rrd)  # a readable, finished file
+    for name in ("coarse", "fine"):
+        events = rec.texts.get(drive_event_path(name), [])
+        if events:  # the drive was enabled: its last recorded state is disabled
+            assert events[-1].text == f"{name}: disabled", (name, [e.text for e in events])
+        else:
+            assert not started, f"{name}: no drive events in a run that started"
+
+
+@pytest.mark.parametrize("when", ["start-up", "mid-move"])
+@pytest.mark.parametrize("sig", STOP_SIGNALS, ids=[s.name for s in STOP_SIGNALS])
+def test_demo_stops_cleanly_on_every_stop_signal(tmp_path: Path, sig: signal.Signals, when: str) -> None:
+    before = _shm()
+    rrd = tmp_path / "d.rrd"
+    proc = _start(["demo", "--loop", "--json", "--rrd", str(rrd)])
+    try:
+        if when == "start-up":
+            time.sleep(0.3)
+        else:
+            _wait_for_control_line(proc)
+            time.sleep(1.0)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    started = bool(out.strip())
+    if started:  # the loop ran: a controlled stop and the summary
+        assert proc.returncode == 0, err[-2000:]
+        summary = json.loads(out)
+        assert summary["faults"] == 0 and summary["stop_reason"] == "controlled stop complete", summary
+    else:  # start-up abandoned
+        assert proc.returncode == 128 + sig, (proc.returncode, err[-2000:])
+        assert f"stopped by {sig.name}" in err and "Traceback" not in err, err[-2000:]
+    if when == "mid-move":
+        assert started
+    _check_recording(rrd, started)
+    assert _shm() <= before, "shared memory left behind"
+
+
+@pytest.mark.parametrize("when", ["start-up", "mid-move"])
+@pytest.mark.parametrize("sig", STOP_SIGNALS, ids=[s.name for s in STOP_SIGNALS])
+def test_run_stops_cleanly_and_removes_its_socket(tmp_path: Path, sig: signal.Signals, when: str) -> None:
+    before = _shm()
+    rrd, sock = tmp_path / "r.rrd", tmp_path / "ctl.sock"
+    proc = _start(["run", str(REPO / "configs" / "demo.yaml"), "--socket", str(sock), "--rrd", str(rrd),
+                   "--duration", "60"])
+    try:
+        if when == "start-up":
+            time.sleep(0.3)
+        else:
+            _wait_for_control_line(proc)
+            from rmtc_hil.edge.ctl import request
+
+            assert request(str(sock), {"cmd": "move", "position_m": 0.05})["ok"] is True
+            time.sleep(0.15)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "Traceback" not in err, err[-2000:]
+    started = "cycles" in err and "stopped (" in err
+    assert proc.returncode in ((0,) if started else (128 + sig,)), (proc.returncode, err[-2000:])
+    if when == "mid-move":
+        assert started
+    assert not sock.exists(), "socket file left behind"
+    _check_recording(rrd, started)
+    assert _shm() <= before, "shared memory left behind"
