@@ -52,6 +52,65 @@ def positive_int(text: str) -> int:
     return v
 
 
+def bounded_float(lo: float, hi: float, *, lo_open: bool = False) -> Callable[[str], float]:
+    """A finite number in [lo, hi] (or (lo, hi] with ``lo_open``): every physical argument has a bound,
+    so 1e308 is a one-line error, not an overflow traceback or an absurd result with exit 0."""
+
+    def parse(text: str) -> float:
+        v = finite_float(text)
+        if v > hi or v < lo or (lo_open and v == lo):
+            lb = "(" if lo_open else "["
+            raise argparse.ArgumentTypeError(f"expected a number in {lb}{lo:g}, {hi:g}], got {text[:40]!r}")
+        return v
+
+    return parse
+
+
+def bounded_int(lo: int, hi: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text[:40]!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"expected an integer in [{lo}, {hi}], got {text[:40]!r}")
+        return v
+
+    return parse
+
+
+def out_file(text: str) -> str:
+    """A file to write: not empty, not a directory, in a directory that exists."""
+    from pathlib import Path
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a file path, got an empty one")
+    p = Path(text)
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory; expected a file path")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: the directory {str(parent)!r} does not exist")
+    return text
+
+
+def out_dir(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a directory path, got an empty one")
+    return text
+
+
+def socket_path(text: str) -> str:
+    if not text.strip() or "\0" in text:
+        raise argparse.ArgumentTypeError("expected a socket file path, got an empty one")
+    return text
+
+
+#: bounds of the command-line's physical and count arguments
+MAX_SECONDS = 7 * 86400.0
+seconds_arg = bounded_float(0.0, MAX_SECONDS, lo_open=True)
+
+
 def nonneg_int(text: str) -> int:
     try:
         v = int(text)
@@ -63,7 +122,7 @@ def nonneg_int(text: str) -> int:
 
 
 def _add_rerun(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rrd", metavar="FILE", help="record telemetry to this .rrd file")
+    p.add_argument("--rrd", type=out_file, metavar="FILE", help="record telemetry to this .rrd file")
     p.add_argument("--viewer", action="store_true", help="spawn a local Rerun viewer")
     p.add_argument("--connect", metavar="ADDR", help="stream to a running Rerun viewer on this machine")
 
@@ -75,15 +134,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     p = sub.add_parser("trajectory", help="minimum-time trajectory of ÿ + aẏ = b·u, |u| <= 1")
-    p.add_argument("--a", type=finite_float, required=True, help="viscous pole a = c/H [1/s], >= 0")
-    p.add_argument("--b", type=positive_float, required=True, help="input gain b = 1/H [m/s²/V], > 0")
-    p.add_argument("--distance", type=finite_float, required=True, help="signed move distance D [m]")
-    p.add_argument("--start", type=finite_float, default=0.0, help="start position y0 [m]")
+    p.add_argument("--a", type=bounded_float(0.0, 1e6), required=True,
+                   help="viscous pole a = c/H [1/s], in [0, 1e6]")
+    p.add_argument("--b", type=bounded_float(0.0, 1e9, lo_open=True), required=True,
+                   help="input gain b = 1/H [m/s²/V], in (0, 1e9]")
+    p.add_argument("--distance", type=bounded_float(-1e3, 1e3), required=True,
+                   help="signed move distance D [m], |D| <= 1000")
+    p.add_argument("--start", type=bounded_float(-1e3, 1e3), default=0.0, help="start position y0 [m]")
     p.add_argument("--coulomb", type=finite_float, default=None,
                    help="normalised Coulomb friction f_c in [0, 1) (Remark 1)")
-    p.add_argument("--dt", type=positive_float, default=1e-3, help="CSV sample period [s]")
+    p.add_argument("--dt", type=bounded_float(1e-6, 1.0), default=1e-3, help="CSV sample period [s], in [1e-6, 1]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--csv", metavar="FILE", help="write t, y, ẏ, ÿ sampled at --dt")
+    p.add_argument("--csv", type=out_file, metavar="FILE", help="write t, y, ẏ, ÿ sampled at --dt")
     p.set_defaults(module="trajectory")
 
     p = sub.add_parser("simulate", help="offline closed-loop simulation of a move")
@@ -96,15 +158,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="whole periods of input delay (default: the drive timing's)")
     p.add_argument("--design", default=None, choices=("given", "rule"),
                    help="gains as the config gives them, or by the design rule (default: the config's)")
-    p.add_argument("--seeds", type=positive_int, default=None, help="run N noise seeds, report statistics")
+    p.add_argument("--seeds", type=bounded_int(1, 10_000), default=None,
+                   help="run N noise seeds (1 to 10000), report statistics")
     p.add_argument("--seed", type=nonneg_int, default=None, help="noise seed (single run)")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--plot", type=out_file, metavar="FILE.png")
     _add_rerun(p)
     p.set_defaults(module="simulate")
 
     p = sub.add_parser("reproduce", help="re-run the paper's simulation section, write a report")
-    p.add_argument("--out", default="reproduce-out", metavar="DIR")
+    p.add_argument("--out", type=out_dir, default="reproduce-out", metavar="DIR")
     p.add_argument("--quick", action="store_true", help="fewer seeds, for a fast check")
     p.set_defaults(module="reproduce")
 
@@ -112,21 +175,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", metavar="CONFIG")
     p.add_argument("--interface", default=None, help="python-can interface (socketcan, virtual)")
     p.add_argument("--channel", default=None, help="CAN channel (vcan0, can0, ...)")
-    p.add_argument("--duration", type=positive_float, default=None, help="stop after S seconds")
+    p.add_argument("--duration", type=seconds_arg, default=None, help="stop after S seconds")
     _add_rerun(p)
     p.set_defaults(module="emulate")
 
     p = sub.add_parser("run", help="the control daemon on the configured bus")
     p.add_argument("config", metavar="CONFIG")
-    p.add_argument("--socket", default=None, metavar="PATH", help="control socket path")
-    p.add_argument("--duration", type=positive_float, default=None, help="stop after S seconds")
+    p.add_argument("--socket", type=socket_path, default=None, metavar="PATH", help="control socket path")
+    p.add_argument("--duration", type=seconds_arg, default=None, help="stop after S seconds")
     p.add_argument("--clear-faults", action="store_true",
                    help="clear a fault a drive is in at start-up (logged); without it such a drive is an error")
     _add_rerun(p)
     p.set_defaults(module="run")
 
     p = sub.add_parser("demo", help="daemon + emulator in one process on an in-process bus")
-    p.add_argument("--duration", type=positive_float, default=None, help="seconds of moves")
+    p.add_argument("--duration", type=seconds_arg, default=None, help="seconds of moves")
     p.add_argument("--clear-faults", action="store_true",
                    help="clear a fault a drive is in at start-up (logged); without it such a drive is an error")
     p.add_argument("--loop", action="store_true",
@@ -141,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("action", choices=["status", "move", "stop", "enable", "disable", "clear"])
     p.add_argument("position", nargs="?", type=finite_float, default=None, metavar="POS",
                    help="end-point target [m] (move)")
-    p.add_argument("--socket", default=None, metavar="PATH")
+    p.add_argument("--socket", type=socket_path, default=None, metavar="PATH")
     p.add_argument("--json", action="store_true")
     p.set_defaults(module="ctl")
 
@@ -149,20 +212,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG")
     p.add_argument("--stage", choices=["coarse", "fine"], default=None)
     p.add_argument("--recording", default=None, metavar="FILE", help=".rrd or CSV (t, u, y) to fit offline")
-    p.add_argument("--out", default=None, metavar="FILE.yaml")
-    p.add_argument("--plot", default=None, metavar="FILE.png")
-    p.add_argument("--seconds", type=positive_float, default=None, help="excitation length per stage")
+    p.add_argument("--out", type=out_file, default=None, metavar="FILE.yaml")
+    p.add_argument("--plot", type=out_file, default=None, metavar="FILE.png")
+    p.add_argument("--seconds", type=bounded_float(0.0, 3600.0, lo_open=True), default=None,
+                   help="excitation length per stage [s], at most 3600")
     p.add_argument("--json", action="store_true")
     p.add_argument("--input-delay", type=finite_float, default=None, metavar="S",
                    help="u_k acts from t_k + S (0 <= S < 2 periods; default: 0 offline, on the bus the "
                         "configured drive timing's delay + current-loop lag)")
-    p.add_argument("--travel", type=positive_float, default=None, metavar="M",
+    p.add_argument("--travel", type=bounded_float(0.0, 10.0, lo_open=True), default=None, metavar="M",
                    help="bus: at most this half-range around the start position [m]")
-    p.add_argument("--save-recording", default=None, metavar="FILE.csv", help="bus: also write t, u, y as CSV")
+    p.add_argument("--save-recording", type=out_file, default=None, metavar="FILE.csv",
+                   help="bus: also write t, u, y as CSV")
     p.set_defaults(module="identify")
 
     p = sub.add_parser("bench", help="control-loop timing benchmark against the emulator")
-    p.add_argument("--seconds", type=positive_float, default=10.0)
+    p.add_argument("--seconds", type=bounded_float(0.0, 3600.0, lo_open=True), default=10.0,
+                   help="seconds of random moves, at most 3600")
     p.add_argument("--config", default=None)
     p.add_argument("--json", action="store_true")
     p.add_argument("--floor", action="store_true", help="also measure this machine's no-op loop floor")

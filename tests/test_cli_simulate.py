@@ -204,8 +204,9 @@ def test_plot_writes_a_png(capsys: pytest.CaptureFixture[str], tmp_path: Path, p
 
 
 def test_plot_unwritable(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    # refused before the run: the directory does not exist
     err = _fails(capsys, CASE3, "--plot", str(tmp_path / "no" / "such" / "dir.png"))
-    assert "cannot write the plot" in err
+    assert "--plot" in err and "does not exist" in err
 
 
 @pytest.mark.parametrize("path", [CASE4, DUAL_NMC], ids=["single", "dual"])

@@ -85,3 +85,37 @@ def test_error_messages_cut_a_huge_value(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as info:
         load_system(p)
     assert len(str(info.value)) < 400 and "expected" in str(info.value)
+
+
+# --------------------------------------------------------------------------- command-line arguments
+
+
+@pytest.mark.parametrize("argv", [
+    ["demo", "--duration", "1e308"], ["bench", "--seconds", "1e308"], ["identify", "--seconds", "1e308"],
+    ["simulate", "configs/paper/case3.yaml", "--seeds", "1000000000"],
+    ["trajectory", "--a", "1e300", "--b", "5", "--distance", "0.1"],
+    ["trajectory", "--a", "10", "--b", "1e300", "--distance", "0.1"],
+    ["trajectory", "--a", "10", "--b", "5", "--distance", "1e308"],
+    ["run", "configs/demo.yaml", "--socket", ""], ["reproduce", "--out", ""],
+    ["simulate", "configs/paper/case3.yaml", "--rrd", ""], ["simulate", "configs/paper/case3.yaml", "--plot", "/"],
+    ["simulate", "configs/paper/case3.yaml", "--rrd", "/no/such/dir/x.rrd"],
+], ids=lambda a: " ".join(a)[:60])
+def test_out_of_range_and_bad_path_arguments_are_one_line_errors(argv: list[str],
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from rmtc_hil.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error:" in err and "Traceback" not in err, err
+
+
+def test_reproduce_never_overwrites_a_readme_that_is_not_its_own(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from rmtc_hil.cli import main
+
+    (tmp_path / "README.md").write_text("# my project\n", encoding="utf-8")
+    assert main(["reproduce", "--out", str(tmp_path), "--quick"]) == 2
+    assert "exists and is not a reproduce report" in capsys.readouterr().err
+    assert (tmp_path / "README.md").read_text(encoding="utf-8") == "# my project\n"

@@ -19,6 +19,7 @@ from rmtc_hil.app.report import FULL_SEEDS, QUICK_SEEDS, build_report, figures, 
 from rmtc_hil.errors import UsageError
 
 REPORT_NAME = "README.md"
+REPORT_TITLE = "# Reproduction of the paper's simulation section"  #: the report's first line
 
 
 def _jsonable(obj: Any) -> Any:
@@ -43,6 +44,14 @@ def write_report(out: str | Path, *, quick: bool = False) -> Path:
         raise UsageError(f"--out: cannot create {out_dir}: {exc.strerror or exc}") from None
     if not out_dir.is_dir():
         raise UsageError(f"--out: {out_dir} is not a directory")
+    existing = out_dir / REPORT_NAME
+    if existing.exists():  # never overwrite someone's README (`--out ""` or `--out .` in a project)
+        try:
+            head = existing.open(encoding="utf-8", errors="replace").readline()
+        except OSError:
+            head = ""
+        if not head.startswith(REPORT_TITLE):
+            raise UsageError(f"--out: {existing} exists and is not a reproduce report; choose an empty directory")
     rep = build_report(QUICK_SEEDS if quick else FULL_SEEDS, quick=quick, progress=lambda m: info(f"reproduce: {m}"))
     for name, fig in figures(rep).items():
         save(fig, out_dir / name)

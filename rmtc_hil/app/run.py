@@ -19,7 +19,7 @@ from rmtc_hil.edge.ctl import CtlServer
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_system(args.config)
-    if args.socket:
+    if args.socket is not None:
         cfg = dataclasses.replace(cfg, ctl=dataclasses.replace(cfg.ctl, socket_path=args.socket))
     # the control socket is claimed before any drive is touched: a second `run` on the same socket is
     # refused here, without configuring or enabling the drives the first one is running
