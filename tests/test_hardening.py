@@ -119,3 +119,21 @@ def test_reproduce_never_overwrites_a_readme_that_is_not_its_own(tmp_path: Path,
     assert main(["reproduce", "--out", str(tmp_path), "--quick"]) == 2
     assert "exists and is not a reproduce report" in capsys.readouterr().err
     assert (tmp_path / "README.md").read_text(encoding="utf-8") == "# my project\n"
+
+
+def test_demo_connect_to_a_dead_viewer_is_one_line_before_anything_starts() -> None:
+    """It printed a gRPC traceback when the recording closed, and exited 0."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.run([sys.executable, "-m", "rmtc_hil", "demo", "--connect", f"127.0.0.1:{port}", "--json"],
+                          capture_output=True, text=True, timeout=120, check=False,
+                          env={**os.environ, "RERUN_ANALYTICS": "0"})
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert f"--connect 127.0.0.1:{port}: no Rerun viewer is listening there" in proc.stderr
+    assert "Traceback" not in proc.stderr and "control:" not in proc.stderr  # refused before the drives

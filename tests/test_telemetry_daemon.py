@@ -250,3 +250,19 @@ def test_sigterm_mid_move_leaves_a_complete_recording(tmp_path: Path) -> None:
     assert np.all(np.abs(pos[n - 20:] - ref[n - 20:]) < 50e-6)
     for name in ("coarse", "fine"):
         assert c.texts[drive_event_path(name)][-1].text == f"{name}: disabled", name
+
+
+def test_demo_recording_is_complete_under_cpu_load(virtual_channel: str, tmp_path: Path) -> None:
+    """The same checks with a busy process pinned to every CPU beside the run: once, on a loaded
+    machine, the coarse drive's last recorded event was `enabled` (the final events lost)."""
+    busy = []
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+    for cpu in cpus:
+        p = subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"])
+        busy.append(p)
+    try:
+        test_demo_recording_is_complete_and_exact(virtual_channel + "-load", tmp_path)
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait(10)

@@ -289,6 +289,10 @@ def build_system(
             rrd = rrd or cfg.telemetry.rrd
             viewer = viewer or cfg.telemetry.viewer
             connect = connect or cfg.telemetry.connect
+            if connect:
+                from rmtc_hil.edge.telemetry.rerun_sink import check_viewer_listening
+
+                check_viewer_listening(connect)
             if rrd or viewer or connect:
                 # Rerun in a child process: the loop only copies rows into shared memory (no GIL sharing)
                 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink

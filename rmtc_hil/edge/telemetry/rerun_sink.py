@@ -216,6 +216,22 @@ def viewer_url(addr: str) -> str:
     return f"{parts.scheme}://{hostport}/proxy"
 
 
+def check_viewer_listening(addr: str, timeout_s: float = 1.0) -> None:
+    """TelemetryError unless something accepts TCP connections at the (loopback) viewer ``addr``:
+    checked before anything starts, instead of a gRPC traceback when the recording closes."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(viewer_url(addr))
+    host, port = parts.hostname or "127.0.0.1", parts.port or DEFAULT_VIEWER_PORT
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise TelemetryError(f"--connect {addr}: no Rerun viewer is listening there ({exc.strerror or exc}); start "
+                             f"one with `rerun --port {port}`, or use --viewer") from None
+
+
 def _rerun_cli() -> list[str]:
     return [sys.executable, "-m", "rerun_cli"]
 
@@ -568,6 +584,11 @@ class RerunSink:
             with self._send_lock:
                 try:
                     self.rec.flush(timeout_sec=30.0)
+                except Exception as exc:  # e.g. a viewer that went away: one line, the file still closes
+                    self.send_errors += 1
+                    self.last_error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+                    print(f"rmtc-hil: telemetry: could not deliver everything: {self.last_error}", file=sys.stderr,
+                          flush=True)
                 finally:
                     self.rec.disconnect()  # closes the file sink, writes the footer
             with contextlib.suppress(Exception):  # interpreter shutting down
@@ -805,6 +826,7 @@ __all__ = [
     "MONOTONIC_TIMELINE",
     "RerunSink",
     "RrdContents",
+    "check_viewer_listening",
     "default_blueprint",
     "demote_current_thread",
     "install_close_on_signal",
