@@ -673,6 +673,12 @@ SDO_ABORT_READ_ONLY = 0x06010002
 SDO_ABORT_VALUE_RANGE = 0x06090030
 SDO_ABORT_LENGTH = 0x06070010
 SDO_ABORT_COMMAND = 0x05040001
+SDO_ABORT_UNSUPPORTED_ACCESS = 0x06010000  #: e.g. a PDO mapping changed while the PDO is valid (CiA 301)
+SDO_ABORT_NOT_MAPPABLE = 0x06040041  #: object cannot be mapped to the PDO
+SDO_ABORT_PDO_LENGTH = 0x06040042  #: number and length of the objects to be mapped would exceed the PDO
+#: EMCY error codes for a received PDO of the wrong length (CiA 301, table 21)
+EMCY_PDO_LENGTH_ERROR = 0x8210  #: PDO not processed due to length error (too short)
+EMCY_PDO_LENGTH_EXCEEDED = 0x8220  #: PDO length exceeded (too long)
 
 
 @dataclass(frozen=True, slots=True)

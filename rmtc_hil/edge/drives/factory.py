@@ -137,6 +137,9 @@ def build_drives(cfg: DrivesConfig, transport: CanTransport) -> DriveGroup:
 
 def build_drive_group(cfg: DrivesConfig, *, now_ns: Callable[[], int] = time.monotonic_ns) -> DriveGroup:
     """Open the bus and build the drives; the caller closes the group."""
+    from rmtc_hil.edge.canopen_log import route_canopen_logging
+
+    route_canopen_logging()
     transport = build_transport(cfg, now_ns=now_ns)
     try:
         return build_drives(cfg, transport)

@@ -101,15 +101,20 @@ def _pdo_map_struct(entries: tuple[tuple[int, int, int], ...], od: Any) -> tuple
     variables = []
     nbits = 0
     for index, sub, bits in entries:
-        obj = od[index]
-        if not isinstance(obj, canopen.objectdictionary.ODVariable):
-            obj = obj[sub]
+        try:
+            obj = od[index]
+            if not isinstance(obj, canopen.objectdictionary.ODVariable):
+                obj = obj[sub]
+        except KeyError:
+            raise SdoAbortedError(co.SDO_ABORT_NO_OBJECT) from None
+        if not getattr(obj, "pdo_mappable", False):
+            raise SdoAbortedError(co.SDO_ABORT_NOT_MAPPABLE)  # the EDS says PDOMapping=0 (e.g. 0x1018:01)
         if len(obj) != bits:
             raise SdoAbortedError(co.SDO_ABORT_LENGTH)
         variables.append(obj)
         nbits += bits
     if nbits > 64 or nbits % 8:
-        raise SdoAbortedError(0x06040042)  # "number and length of objects exceed PDO length"
+        raise SdoAbortedError(co.SDO_ABORT_PDO_LENGTH)
     return variables, nbits // 8
 
 
@@ -315,6 +320,11 @@ class EmulatedCia402Drive:
         if self.nmt in (co.NmtState.STOPPED, co.NmtState.BOOTUP):
             return  # no SDO in STOPPED (and before boot-up)
         self.host.count("sdo_requests")
+        if len(data) == co.SDO_DLC and data[0] >> 5 == 7:  # no client command specifier 7 (CiA 301)
+            index, sub = int.from_bytes(bytes(data[1:3]), "little"), data[3]
+            self.host.send(co.cob_id(co.FrameKind.SDO_TX, self.node_id), co.encode_sdo_abort(index, sub,
+                                                                                            co.SDO_ABORT_COMMAND))
+            return
         self.local.sdo.on_request(can_id, data, timestamp)
 
     def _on_sdo_read(self, index: int, subindex: int, od: Any) -> int | None:
@@ -337,9 +347,28 @@ class EmulatedCia402Drive:
                 self._read_heartbeat_config(ov)
                 self._next_hb_ns = None  # restart the producer timer at the next service
             elif index in (0x1400, 0x1600, 0x1800, 0x1A00):
+                self._check_pdo_write(index, subindex, int(value))
                 self._compile_pdos(ov)
             elif index in (0x6041, 0x6064, 0x606C, 0x6061, 0x6077):
                 raise SdoAbortedError(co.SDO_ABORT_READ_ONLY)
+
+    def _check_pdo_write(self, index: int, subindex: int, value: int) -> None:
+        """CiA 301's order for changing a PDO: make it invalid (COB-ID bit 31), set the mapping's
+        sub-index 0 to 0, write the entries, set sub-index 0, make it valid. Anything else is aborted,
+        and so is a transmission type or event timer this emulator does not produce."""
+        comm = 0x1400 if index in (0x1400, 0x1600) else 0x1800
+        valid = not self._od_int(comm, 1) & _PDO_NOT_VALID
+        if index in (0x1600, 0x1A00):
+            if valid:
+                raise SdoAbortedError(co.SDO_ABORT_UNSUPPORTED_ACCESS)  # the PDO must be invalid first
+            if subindex >= 1 and self._od_int(index, 0):
+                raise SdoAbortedError(co.SDO_ABORT_UNSUPPORTED_ACCESS)  # sub-index 0 must be 0 first
+            if subindex >= 1 and value:  # the entry itself: an object that exists, is mappable, of that length
+                _pdo_map_struct(((value >> 16, (value >> 8) & 0xFF, value & 0xFF),), self.local.object_dictionary)
+        if index == 0x1800 and subindex == 2 and not 1 <= value <= co.SYNC_COUNTER_MAX:
+            raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)  # only synchronous TPDOs (1..240) are produced
+        if index == 0x1800 and subindex == 5 and value:
+            raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)  # no event timer: it would never fire
 
     def _set_mode(self, mode: int) -> None:
         supported = self._od_int(0x6502, 0)
@@ -361,24 +390,26 @@ class EmulatedCia402Drive:
                 with self._lock:
                     self._on_rpdo(data)
         elif arbitration_id == self._consumer_hb_id:
-            if self.consumer_ms:
+            if len(data) != 1:  # a heartbeat is one byte (the NMT state): anything else arms nothing
+                self.host.count("rx_malformed")
+            elif self.consumer_ms:
                 self._consumer_deadline_ns = now_ns + self.consumer_ms * 1_000_000
         elif arbitration_id == self.sdo_rx_id and self.inline_sdo and len(data) == co.SDO_DLC:
             self.sdo_request(arbitration_id, bytearray(data), now_ns * 1e-9)
 
     def _on_rpdo(self, data: bytes | bytearray) -> None:
+        want = co.RPDO1_DLC if self._rpdo_default else self._rpdo_len
+        if len(data) != want:  # CiA 301: not processed, and said so
+            self.host.count("rx_malformed")
+            self._emcy(co.EMCY_PDO_LENGTH_ERROR if len(data) < want else co.EMCY_PDO_LENGTH_EXCEEDED,
+                       ERR_REG_GENERIC | ERR_REG_COMMUNICATION)
+            return
         if self._rpdo_default:
-            if len(data) != co.RPDO1_DLC:
-                self.host.count("rx_malformed")
-                return
             cw, torque = co.decode_rpdo1(data)
             self.target_permille = torque
             # level-triggered, as in a real drive: an unchanged controlword still takes a transition
             # that became possible meanwhile (e.g. shutdown held through quick stop -> switch on disabled)
             self._apply_controlword(cw)
-            return
-        if len(data) < self._rpdo_len:
-            self.host.count("rx_malformed")
             return
         offset = 0
         for var in self._rpdo_vars:
@@ -460,6 +491,9 @@ class EmulatedCia402Drive:
 
     def _emcy(self, code: int, register: int) -> None:
         self.emcy_log.append((code, register))
+        if self.nmt is co.NmtState.STOPPED:  # CiA 301: no EMCY in STOPPED (the error is still latched)
+            self.host.count("emcy_suppressed_stopped")
+            return
         self.host.send(self.emcy_id, co.encode_emcy(code, register))
 
     @property
@@ -522,7 +556,8 @@ class EmulatedCia402Drive:
         else:
             offset = 0
             for var in self._tpdo_vars:
-                raw = var.encode_raw(self._live(var.index, var.subindex) or 0)
+                live = self._live(var.index, var.subindex)
+                raw = var.encode_raw(live if live is not None else self._od_int(var.index, var.subindex))
                 msg.data[offset : offset + len(raw)] = raw
                 offset += len(raw)
         self.host.send_cyclic(self.index, msg)

@@ -147,6 +147,9 @@ class Emulator:
         channel: str | None = None,
     ) -> Emulator:
         """Open the bus of the config (or ``interface``/``channel``); SDO on a second handle."""
+        from rmtc_hil.edge.canopen_log import route_canopen_logging
+
+        route_canopen_logging()
         iface = interface or config.bus.interface
         chan = channel or config.bus.channel
         bus = open_bus(iface, chan)
