@@ -86,11 +86,22 @@ def out_file(text: str) -> str:
     if not text.strip():
         raise argparse.ArgumentTypeError("expected a file path, got an empty one")
     p = Path(text)
-    if p.is_dir():
-        raise argparse.ArgumentTypeError(f"{text!r} is a directory; expected a file path")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise argparse.ArgumentTypeError(f"{text!r}: the directory {str(parent)!r} does not exist")
+    shown = text if len(text) <= 80 else text[:79] + "…"
+    try:
+        if p.is_dir():
+            raise argparse.ArgumentTypeError(f"{shown!r} is a directory; expected a file path")
+        parent = p.parent if str(p.parent) else Path(".")
+        if not parent.is_dir():
+            raise argparse.ArgumentTypeError(f"{shown!r}: the directory {str(parent)[:80]!r} does not exist")
+    except OSError as exc:  # a name too long, a path through a file, ...
+        raise argparse.ArgumentTypeError(f"{shown!r}: not a usable path ({exc.strerror or exc})") from None
+    return text
+
+
+def in_file(text: str) -> str:
+    """A file to read: not an empty path (which would silently mean a default)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a file path, got an empty one")
     return text
 
 
@@ -160,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gains as the config gives them, or by the design rule (default: the config's)")
     p.add_argument("--seeds", type=bounded_int(1, 10_000), default=None,
                    help="run N noise seeds (1 to 10000), report statistics")
-    p.add_argument("--seed", type=nonneg_int, default=None, help="noise seed (single run)")
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=None, help="noise seed (single run)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", type=out_file, metavar="FILE.png")
     _add_rerun(p)
@@ -195,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop", action="store_true",
                    help="keep moving (the scripted moves over and over) until Ctrl-C or --duration: to watch "
                         "live with --viewer or --connect")
-    p.add_argument("--config", default=None, help="demo config (default: the packaged configs/demo.yaml)")
+    p.add_argument("--config", type=in_file, default=None, help="demo config (default: the packaged configs/demo.yaml)")
     p.add_argument("--json", action="store_true")
     _add_rerun(p)
     p.set_defaults(module="demo")
@@ -229,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="control-loop timing benchmark against the emulator")
     p.add_argument("--seconds", type=bounded_float(0.0, 3600.0, lo_open=True), default=10.0,
                    help="seconds of random moves, at most 3600")
-    p.add_argument("--config", default=None)
+    p.add_argument("--config", type=in_file, default=None, help="config (default: the packaged configs/demo.yaml)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--floor", action="store_true", help="also measure this machine's no-op loop floor")
     p.add_argument("--sink", choices=["null", "rerun"], default="null", help="telemetry sink during the run")

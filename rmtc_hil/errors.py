@@ -28,10 +28,10 @@ class ConfigError(RmtcError):
         self.key = key
         where = ""
         if file:
-            where += f"{file}: "
+            where += f"{file if len(file) <= 200 else file[:199] + '…'}: "
         if key:
-            where += f"{key}: "
-        super().__init__(where + message)
+            where += f"{key if len(key) <= 120 else key[:119] + '…'}: "
+        super().__init__(where + (message if len(message) <= 600 else message[:599] + "…"))
 
 
 class TrajectoryError(RmtcError):

@@ -137,3 +137,44 @@ def test_demo_connect_to_a_dead_viewer_is_one_line_before_anything_starts() -> N
     assert proc.returncode == 2 and proc.stdout == ""
     assert f"--connect 127.0.0.1:{port}: no Rerun viewer is listening there" in proc.stderr
     assert "Traceback" not in proc.stderr and "control:" not in proc.stderr  # refused before the drives
+
+
+@pytest.mark.parametrize("what", ["/dev/zero", "/dev/urandom", "fifo", "binary", "long-name"])
+def test_identify_recording_that_is_not_a_recording(tmp_path: Path, what: str,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """/dev/zero and a FIFO never returned; binary files and a long name gave tracebacks."""
+    import os
+
+    from rmtc_hil.cli import main
+
+    path = what
+    if what == "fifo":
+        path = str(tmp_path / "rec.csv")
+        os.mkfifo(path)
+    elif what == "binary":
+        path = str(_write(tmp_path, "rec.csv", bytes(range(256)) * 8))
+    elif what == "long-name":
+        path = "x" * 5000
+    rc = main(["identify", "--recording", path])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert ("not a regular file" in err) or ("not a UTF-8 text CSV" in err) or ("File name too long" in err), err
+
+
+def test_an_empty_config_path_is_not_the_default(capsys: pytest.CaptureFixture[str]) -> None:
+    from rmtc_hil.cli import main
+
+    for argv in (["demo", "--config", ""], ["bench", "--config", ""]):
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        assert info.value.code == 2 and "expected a file path, got an empty one" in capsys.readouterr().err
+
+
+def test_reproduce_refuses_a_directory_with_other_things_in_it(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    from rmtc_hil.cli import main
+
+    (tmp_path / "notes.txt").write_text("mine\n", encoding="utf-8")
+    assert main(["reproduce", "--out", str(tmp_path), "--quick"]) == 2
+    assert "is not empty and holds no reproduce report" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

@@ -120,3 +120,25 @@ def test_run_stops_cleanly_and_removes_its_socket(tmp_path: Path, sig: signal.Si
     assert not sock.exists(), "socket file left behind"
     _check_recording(rrd, started)
     assert _shm() <= before, "shared memory left behind"
+
+
+def test_three_sigints_keep_the_summary_and_leave_nothing_behind(tmp_path: Path) -> None:
+    """Three SIGINTs lost the JSON summary and leaked shared memory: now the first is a controlled
+    stop, the second an immediate one, and later ones wait for the exit path to finish."""
+    before = _shm()
+    rrd = tmp_path / "d.rrd"
+    proc = _start(["demo", "--loop", "--json", "--rrd", str(rrd)])
+    try:
+        _wait_for_control_line(proc)
+        time.sleep(0.5)
+        for _ in range(3):
+            proc.send_signal(signal.SIGINT)
+            time.sleep(0.02)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert json.loads(out)["faults"] == 0
+    _check_recording(rrd, True)
+    assert _shm() <= before

@@ -31,7 +31,7 @@ from rmtc_hil.errors import UsageError
 
 
 def run(args: argparse.Namespace) -> int:
-    path = args.config or str(packaged_config("demo.yaml"))
+    path = args.config if args.config is not None else str(packaged_config("demo.yaml"))
     cfg = load_system(path)
     if cfg.emulator is None:
         raise UsageError(f"--config: {path} has no emulator section; bench runs against the emulator")

@@ -15,7 +15,7 @@ LOOP_GRACE_S = 10.0
 
 
 def run(args: argparse.Namespace) -> int:
-    path = args.config or str(packaged_config("demo.yaml"))
+    path = args.config if args.config is not None else str(packaged_config("demo.yaml"))
     cfg = load_system(path)
     if cfg.emulator is None:
         info(f"rmtc-hil demo: {path} has no emulator section; demo needs one")

@@ -96,6 +96,11 @@ def read_csv(path: str | Path, stage: str | None = None) -> dict[str, StageRecor
     try:
         with p.open(newline="", encoding="utf-8") as fh:
             rows = list(csv.reader(row for row in fh if not row.lstrip().startswith("#")))
+    except UnicodeDecodeError as exc:
+        raise IdentificationError(f"{p}: not a UTF-8 text CSV (byte 0x{exc.object[exc.start]:02X} at offset "
+                                  f"{exc.start}); expected t_s,u_v,y_m rows or a .rrd recording") from None
+    except csv.Error as exc:
+        raise IdentificationError(f"{p}: not a CSV ({exc})") from None
     except OSError as exc:
         raise UsageError(f"--recording: cannot read {p}: {exc.strerror}") from None
     if len(rows) < 2:
@@ -186,10 +191,27 @@ def read_rrd_recording(path: str | Path, stage: str | None = None) -> dict[str, 
     return out
 
 
+#: a recording to fit is at most this large (a 20 s CSV at 1 kHz is ~1 MB; an hour's .rrd ~2 GB)
+MAX_RECORDING_BYTES = 4 << 30
+
+
 def read_recording(path: str | Path, stage: str | None = None) -> dict[str, StageRecording]:
+    """A CSV or .rrd recording: a regular file (not a device or a FIFO, which would never end), of
+    bounded size; every failure is one line."""
+    import stat
+
     p = Path(path)
-    if not p.exists():
-        raise UsageError(f"--recording: {p}: no such file")
+    shown = str(p) if len(str(p)) <= 120 else str(p)[:119] + "…"
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise UsageError(f"--recording: {shown}: no such file") from None
+    except OSError as exc:
+        raise UsageError(f"--recording: {shown}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise UsageError(f"--recording: {shown}: not a regular file (a CSV or .rrd recording)")
+    if st.st_size > MAX_RECORDING_BYTES:
+        raise UsageError(f"--recording: {shown}: {st.st_size} bytes, larger than a recording to fit")
     if p.suffix.lower() == ".rrd":
         return read_rrd_recording(p, stage)
     return read_csv(p, stage)

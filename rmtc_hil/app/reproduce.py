@@ -52,6 +52,9 @@ def write_report(out: str | Path, *, quick: bool = False) -> Path:
             head = ""
         if not head.startswith(REPORT_TITLE):
             raise UsageError(f"--out: {existing} exists and is not a reproduce report; choose an empty directory")
+    elif any(out_dir.iterdir()):  # a directory with other things in it (`--out /`, `--out ~`)
+        raise UsageError(f"--out: {out_dir} is not empty and holds no reproduce report; choose an empty or new "
+                         "directory")
     rep = build_report(QUICK_SEEDS if quick else FULL_SEEDS, quick=quick, progress=lambda m: info(f"reproduce: {m}"))
     for name, fig in figures(rep).items():
         save(fig, out_dir / name)

@@ -29,6 +29,10 @@ from rmtc_hil.errors import ConfigError
 
 T = TypeVar("T")
 
+#: every number in a config, whatever its field: a bound that refuses 1e308 and 400-digit integers
+MAX_MAGNITUDE = 1e12
+MAX_INT = 2**53
+
 _MISSING = dataclasses.MISSING
 
 
@@ -119,13 +123,22 @@ def _convert(tp: Any, value: Any, key: str, file: str | None) -> Any:
         raise ConfigError(f"got {_short(value)}, expected true or false", file=file, key=key)
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > MAX_INT:
+                raise ConfigError(f"got {_short(value)}, expected an integer of magnitude at most 2**53",
+                                  file=file, key=key)
             return value
         raise ConfigError(f"got {_short(value)}, expected an integer", file=file, key=key)
     if tp is float:
         if isinstance(value, int | float) and not isinstance(value, bool):
-            fv = float(value)
+            try:
+                fv = float(value)
+            except OverflowError:
+                fv = math.inf
             if not math.isfinite(fv):
                 raise ConfigError(f"got {_short(value)}, expected a finite number", file=file, key=key)
+            if abs(fv) > MAX_MAGNITUDE:
+                raise ConfigError(f"got {_short(value)}, expected a number of magnitude at most {MAX_MAGNITUDE:g} "
+                                  "(no quantity of a rig is larger, in SI units)", file=file, key=key)
             return fv
         raise ConfigError(f"got {_short(value)}, expected a number", file=file, key=key)
     if tp is str:
@@ -194,6 +207,8 @@ def build(cls: type[T], data: Any, *, file: str | None = None, prefix: str = "")
 
 def _keyed_error(msg: str, file: str | None, prefix: str) -> ConfigError:
     """``ValueError("key: message")`` from a dataclass check -> ConfigError at ``prefix.key``."""
+    if len(msg) > 400:  # a huge value in a dataclass's own message: cut, never repeat it whole
+        msg = msg[:399] + "…"
     sub, sep, rest = msg.partition(": ")
     if sep and " " not in sub and sub.replace("_", "").replace(".", "").isalnum():
         return ConfigError(rest, file=file, key=f"{prefix}.{sub}" if prefix else sub)
