@@ -119,7 +119,7 @@ def socket_path(text: str) -> str:
 
 #: bounds of the command-line's physical and count arguments
 MAX_SECONDS = 7 * 86400.0
-seconds_arg = bounded_float(0.0, MAX_SECONDS, lo_open=True)
+seconds_arg = bounded_float(1e-3, MAX_SECONDS)  #: at least one cycle
 
 
 def nonneg_int(text: str) -> int:
@@ -145,10 +145,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     p = sub.add_parser("trajectory", help="minimum-time trajectory of ÿ + aẏ = b·u, |u| <= 1")
-    p.add_argument("--a", type=bounded_float(0.0, 1e6), required=True,
-                   help="viscous pole a = c/H [1/s], in [0, 1e6]")
-    p.add_argument("--b", type=bounded_float(0.0, 1e9, lo_open=True), required=True,
-                   help="input gain b = 1/H [m/s²/V], in (0, 1e9]")
+    p.add_argument("--a", type=bounded_float(0.0, 1e5), required=True,
+                   help="viscous pole a = c/H [1/s], in [0, 1e5]")
+    p.add_argument("--b", type=bounded_float(1e-6, 1e6), required=True,
+                   help="input gain b = 1/H [m/s²/V], in [1e-6, 1e6]")
     p.add_argument("--distance", type=bounded_float(-1e3, 1e3), required=True,
                    help="signed move distance D [m], |D| <= 1000")
     p.add_argument("--start", type=bounded_float(-1e3, 1e3), default=0.0, help="start position y0 [m]")
@@ -225,8 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recording", default=None, metavar="FILE", help=".rrd or CSV (t, u, y) to fit offline")
     p.add_argument("--out", type=out_file, default=None, metavar="FILE.yaml")
     p.add_argument("--plot", type=out_file, default=None, metavar="FILE.png")
-    p.add_argument("--seconds", type=bounded_float(0.0, 3600.0, lo_open=True), default=None,
-                   help="excitation length per stage [s], at most 3600")
+    p.add_argument("--seconds", type=bounded_float(0.1, 3600.0), default=None,
+                   help="excitation length per stage [s], 0.1 to 3600")
     p.add_argument("--json", action="store_true")
     p.add_argument("--input-delay", type=finite_float, default=None, metavar="S",
                    help="u_k acts from t_k + S (0 <= S < 2 periods; default: 0 offline, on the bus the "
@@ -238,8 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(module="identify")
 
     p = sub.add_parser("bench", help="control-loop timing benchmark against the emulator")
-    p.add_argument("--seconds", type=bounded_float(0.0, 3600.0, lo_open=True), default=10.0,
-                   help="seconds of random moves, at most 3600")
+    p.add_argument("--seconds", type=bounded_float(0.01, 3600.0), default=10.0,
+                   help="seconds of random moves, 0.01 to 3600")
     p.add_argument("--config", type=in_file, default=None, help="config (default: the packaged configs/demo.yaml)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--floor", action="store_true", help="also measure this machine's no-op loop floor")

@@ -178,3 +178,18 @@ def test_reproduce_refuses_a_directory_with_other_things_in_it(tmp_path: Path,
     assert main(["reproduce", "--out", str(tmp_path), "--quick"]) == 2
     assert "is not empty and holds no reproduce report" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+@pytest.mark.parametrize(("key", "value"), [("a", 1e11), ("b", 1e11), ("b", 1e-300), ("a", -1.0)])
+def test_a_plant_outside_the_physical_range_is_refused(tmp_path: Path, key: str, value: float,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """b = 1e-300 divided by zero; a or b of 1e11 gave an absurd result with exit 0."""
+    from rmtc_hil.cli import main
+
+    cfg = yaml.safe_load((REPO / "configs" / "paper" / "case3.yaml").read_text(encoding="utf-8"))
+    cfg["scenario"]["plant"][key] = value
+    p = tmp_path / "plant.yaml"
+    p.write_text(yaml.safe_dump(cfg), encoding="utf-8")
+    assert main(["simulate", str(p), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"scenario.plant.{key}: expected" in err and "Traceback" not in err, err

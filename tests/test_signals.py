@@ -142,3 +142,28 @@ def test_three_sigints_keep_the_summary_and_leave_nothing_behind(tmp_path: Path)
     assert json.loads(out)["faults"] == 0
     _check_recording(rrd, True)
     assert _shm() <= before
+
+
+def test_a_second_run_on_the_same_socket_touches_no_drive(tmp_path: Path) -> None:
+    """It configured and enabled the same drives before finding the socket taken (the first daemon
+    then tripped): now it is refused before building anything, and the first one runs on."""
+    from rmtc_hil.edge.ctl import request
+
+    sock = tmp_path / "ctl.sock"
+    first = _start(["run", str(REPO / "configs" / "demo.yaml"), "--socket", str(sock), "--duration", "60"])
+    try:
+        _wait_for_control_line(first)
+        second = subprocess.run([sys.executable, "-m", "rmtc_hil", "run", str(REPO / "configs" / "demo.yaml"),
+                                 "--socket", str(sock)], capture_output=True, text=True, env=ENV, timeout=60,
+                                check=False, cwd=REPO)
+        assert second.returncode == 2, second.stderr
+        assert f"a daemon is already listening at {sock}" in second.stderr
+        assert "control:" not in second.stderr and "Traceback" not in second.stderr  # no law, no drives built
+        status = request(str(sock), {"cmd": "status"})
+        assert status["ok"] is True and status["mode"] == "enabled" and status["faults"] == 0, status
+        first.send_signal(signal.SIGTERM)
+        _, err = first.communicate(timeout=60)
+        assert first.returncode == 0 and "fault: none" in err, err[-2000:]
+    finally:
+        if first.poll() is None:
+            first.kill()

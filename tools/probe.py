@@ -58,7 +58,10 @@ LEGITIMATE = {("trajectory", "--a", "10", "--b", "5", "--distance", "-1"),
               ("trajectory", "--a", "0", "--b", "5", "--distance", "0.1"),
               ("trajectory", "--a", "10", "--b", "5", "--distance", "0"),
               ("simulate", "configs/paper/case3.yaml", "--seed", "0"),
-              ("simulate", "configs/paper/case3.yaml", "--delay-samples", "0")}
+              ("simulate", "configs/paper/case3.yaml", "--delay-samples", "0"),
+              ("trajectory", "--a", "1e-320", "--b", "5", "--distance", "0.1"),  # a tiny damping is a damping
+              ("trajectory", "--a", "10", "--b", "5", "--distance", "1e-320"),  # a tiny move is a move
+              ("--version", "--bogus")}  # argparse prints the version before it reads further
 
 
 def _leaves(obj: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
@@ -141,7 +144,8 @@ def _cli_cases(tmp: Path) -> list[list[str]]:
     for f in files:
         out += [["simulate", f], ["demo", "--config", f], ["run", f], ["emulate", f], ["identify", f],
                 ["bench", "--config", f], ["identify", "--recording", f]]
-    nums = ["1e308", "-1", "0", "nan", "inf", "-inf", "1" + "0" * 400, "abc", "", "0x10"]
+    nums = ["1e308", "-1", "0", "nan", "inf", "-inf", "1" + "0" * 400, "abc", "", "0x10", "-1e308", "1e-320",
+            "9" * 30, " 5", "5e"]  # (" 5" is a 5 with a space: legitimate wherever 5 is)
     for n in nums:
         out += [["demo", "--duration", n], ["bench", "--seconds", n], ["identify", "--seconds", n],
                 ["simulate", "configs/paper/case3.yaml", "--seeds", n], ["simulate", "configs/paper/case3.yaml",
@@ -151,7 +155,10 @@ def _cli_cases(tmp: Path) -> list[list[str]]:
                 ["trajectory", "--a", "10", "--b", "5", "--distance", n],
                 ["trajectory", "--a", "10", "--b", "5", "--distance", "0.1", "--dt", n],
                 ["simulate", "configs/paper/case3.yaml", "--delay-samples", n],
-                ["ctl", "move", n, "--socket", str(tmp / "none.sock")]]
+                ["ctl", "move", n, "--socket", str(tmp / "none.sock")],
+                ["emulate", "configs/emulator-cia402.yaml", "--duration", n],
+                ["run", "configs/demo.yaml", "--duration", n, "--socket", str(tmp / "p.sock")],
+                ["identify", "--recording", "x.csv", "--input-delay", n]]
     paths = ["", "/", str(REPO / "docs"), str(tmp)]
     for p in paths:
         out += [["reproduce", "--out", p, "--quick"] if p != str(tmp) else ["simulate", "configs/paper/case3.yaml",
@@ -184,7 +191,7 @@ def part2(tmp: Path, quick: bool) -> dict[str, Any]:
             tracebacks += 1
             findings.append({"kind": "traceback", "argv": [a[:60] for a in argv],
                              "tail": proc.stderr.strip().splitlines()[-1][:200]})
-        elif proc.returncode == 0 and tuple(argv) in LEGITIMATE:
+        elif proc.returncode == 0 and (tuple(argv) in LEGITIMATE or " 5" in argv):
             legitimate += 1
         elif proc.returncode == 0:
             accepted += 1

@@ -55,6 +55,9 @@ class AxisDriveConfig:
     software_limits_m: tuple[float, float] | None = field_(None, doc="CiA 402 0x607D (min, max) position, m")
 
     def _validate(self) -> None:
+        from rmtc_hil.config.emulator import check_stage_name
+
+        check_stage_name(self.name)
         if self.scaling is not None and self.scaling_axis is not None:
             raise ValueError("scaling_axis: give either scaling_axis or an inline scaling, not both")
         if self.software_limits_m is not None and not self.software_limits_m[0] < self.software_limits_m[1]:

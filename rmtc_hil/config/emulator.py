@@ -142,6 +142,7 @@ class StageConfig:
     travel_limits_m: tuple[float, float] | None = None  #: inelastic hard stops [lo, hi]
 
     def _validate(self) -> None:
+        check_stage_name(self.name)
         if self.travel_limits_m is not None:
             lo, hi = self.travel_limits_m
             if not lo < hi:
@@ -150,11 +151,29 @@ class StageConfig:
                 raise ValueError(f"initial_position_m: {self.initial_position_m} outside travel_limits_m")
 
 
+_NAME = __import__("re").compile(r"[A-Za-z0-9_-]{1,32}")
+
+
+def check_stage_name(name: str) -> None:
+    """A stage's name goes into telemetry paths and messages: 1 to 32 of A-Z a-z 0-9 _ -."""
+    if not _NAME.fullmatch(name):
+        raise ValueError(f"name: expected 1 to 32 letters, digits, _ or -, got {name[:40]!r}")
+
+
 @dataclass(frozen=True)
 class BusOptions:
     interface: str = "virtual"
     channel: str = "rmtc"
     bitrate: int = field_(1_000_000, gt=0)
+
+    def _validate(self) -> None:
+        from rmtc_hil.config.drives import Interface
+
+        allowed = [i.value for i in Interface]  # the daemon's: never udp_multicast (not loopback-only)
+        if self.interface not in allowed:
+            raise ValueError(f"interface: expected one of {', '.join(allowed)}, got {self.interface[:40]!r}")
+        if not self.channel.strip():
+            raise ValueError("channel: expected a CAN channel name (vcan0, can0, …), got an empty one")
 
 
 @dataclass(frozen=True)

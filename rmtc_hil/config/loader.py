@@ -32,6 +32,7 @@ T = TypeVar("T")
 #: every number in a config, whatever its field: a bound that refuses 1e308 and 400-digit integers
 MAX_MAGNITUDE = 1e12
 MAX_INT = 2**53
+MAX_STRING = 4096  #: characters in any string value (a path at most PATH_MAX)
 
 _MISSING = dataclasses.MISSING
 
@@ -143,6 +144,9 @@ def _convert(tp: Any, value: Any, key: str, file: str | None) -> Any:
         raise ConfigError(f"got {_short(value)}, expected a number", file=file, key=key)
     if tp is str:
         if isinstance(value, str):
+            if len(value) > MAX_STRING:
+                raise ConfigError(f"got a string of {len(value)} characters, expected at most {MAX_STRING}",
+                                  file=file, key=key)
             return value
         raise ConfigError(f"got {_short(value)}, expected a string", file=file, key=key)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):

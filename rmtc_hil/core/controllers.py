@@ -240,7 +240,9 @@ class NominalModel:
         _check(_finite(a) and a >= 0.0, "a", f"must be >= 0, got {a}")
         _check(_finite(b) and b > 0.0, "b", f"must be > 0, got {b}")
         _check(_finite(period_s) and period_s > 0.0, "period_s", f"must be > 0, got {period_s}")
-        from rmtc_hil.core.plant import zoh_model  # the one definition of (37)
+        from rmtc_hil.core.plant import check_plant_ab, zoh_model  # the one definition of (37)
+
+        check_plant_ab(a, b)
 
         am, bm = zoh_model(a, b, period_s)
         b1, b2 = float(bm[0]), float(bm[1])

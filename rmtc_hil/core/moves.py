@@ -27,6 +27,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from rmtc_hil.core.plant import check_plant_ab
 from rmtc_hil.core.trajectory import MinimumTimeTrajectory, _log1p_over_x, _phi, plan
 from rmtc_hil.errors import MoveRejected
 
@@ -61,6 +62,7 @@ class MovePlant:
             raise ValueError(f"a: got {self.a!r}, expected a finite number >= 0")
         if not (math.isfinite(self.b) and self.b > 0):
             raise ValueError(f"b: got {self.b!r}, expected a finite number > 0")
+        check_plant_ab(self.a, self.b)
         if not (math.isfinite(self.u_nominal_v) and self.u_nominal_v > 0):
             raise ValueError(f"u_nominal_v: got {self.u_nominal_v!r}, expected a finite number > 0")
         if not (math.isfinite(self.coulomb_v) and 0 <= self.coulomb_v < self.u_nominal_v):

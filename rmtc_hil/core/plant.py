@@ -49,6 +49,22 @@ def _log1p_over_x(x: float) -> float:
     return math.log1p(x) / x
 
 
+#: the stages this product is for, in the mass-damper form ÿ + aẏ = b·u: a = c/H in [0, A_MAX] 1/s and
+#: b = 1/H in [B_MIN, B_MAX] m/s²/V. Outside them the arithmetic breaks down (1/b, exp(−a·T)) long
+#: before a plant is physical: a b of 1e−300 divided by zero, one of 1e300 gave an absurd result.
+A_MAX = 1e5
+B_MIN = 1e-6
+B_MAX = 1e6
+
+
+def check_plant_ab(a: float, b: float) -> None:
+    """ValueError ``"a: …"`` / ``"b: …"`` unless 0 <= a <= A_MAX and B_MIN <= b <= B_MAX (finite)."""
+    if not (isinstance(a, int | float) and math.isfinite(a) and 0.0 <= a <= A_MAX):
+        raise ValueError(f"a: expected a = c/H in [0, {A_MAX:g}] 1/s, got {a!r}")
+    if not (isinstance(b, int | float) and math.isfinite(b) and B_MIN <= b <= B_MAX):
+        raise ValueError(f"b: expected b = 1/H in [{B_MIN:g}, {B_MAX:g}] m/s²/V, got {b!r}")
+
+
 @dataclass(frozen=True)
 class StageParams:
     """One stage: ÿ + a·ẏ = b·(u − F(ẏ) + d). Friction levels in volts of u (both ≥ 0).
@@ -75,6 +91,7 @@ class StageParams:
             raise ValueError(f"a: expected a >= 0 (a = c/H), got {self.a}")
         if self.b <= 0:
             raise ValueError(f"b: expected b > 0 (b = 1/H), got {self.b}")
+        check_plant_ab(self.a, self.b)
         for name in ("coulomb_pos_v", "coulomb_neg_v"):
             level = getattr(self, name)
             if level < 0:

@@ -52,7 +52,7 @@ from rmtc_hil.core.controllers import (
     make_controller,
 )
 from rmtc_hil.core.dual import DualStageController, FineStageGains, NmcGains
-from rmtc_hil.core.plant import MassDamperPlant, StageParams
+from rmtc_hil.core.plant import MassDamperPlant, StageParams, check_plant_ab
 from rmtc_hil.core.timing import DriveTiming, DriveTimingModel, TimingPreset, advance_period, resolve
 from rmtc_hil.core.trajectory import MinimumTimeTrajectory, plan
 
@@ -131,6 +131,7 @@ class Nominal:
     def __post_init__(self) -> None:
         _check(_finite(self.a) and self.a >= 0.0, "a", f"must be >= 0, got {self.a!r}")
         _check(_finite(self.b) and self.b > 0.0, "b", f"must be > 0, got {self.b!r}")
+        check_plant_ab(self.a, self.b)
 
 
 @dataclass(frozen=True)
@@ -207,6 +208,8 @@ class SingleStageScenario:
         _check(_finite(self.distance_m), "distance_m", f"must be a finite number, got {self.distance_m!r}")
         _check(_finite(self.start_m), "start_m", f"must be a finite number, got {self.start_m!r}")
         _check(isinstance(self.controller, ControllerKind), "controller", "must be a ControllerKind")
+        _check(_finite(self.trajectory_coulomb) and 0.0 <= self.trajectory_coulomb < 1.0, "trajectory_coulomb",
+               f"must be a normalised friction in [0, 1), got {self.trajectory_coulomb!r}")
 
     def trajectory(self) -> MinimumTimeTrajectory:
         return plan(self.nominal.a, self.nominal.b, self.distance_m, self.start_m, self.trajectory_coulomb)
@@ -237,6 +240,8 @@ class DualStageScenario:
     def __post_init__(self) -> None:
         _check(_finite(self.fine_range_m) and self.fine_range_m > 0.0, "fine_range_m",
                f"must be > 0, got {self.fine_range_m!r}")
+        _check(_finite(self.trajectory_coulomb) and 0.0 <= self.trajectory_coulomb < 1.0, "trajectory_coulomb",
+               f"must be a normalised friction in [0, 1), got {self.trajectory_coulomb!r}")
         _check(_finite(self.distance_m), "distance_m", f"must be a finite number, got {self.distance_m!r}")
         _check(_finite(self.start_m), "start_m", f"must be a finite number, got {self.start_m!r}")
         _check(isinstance(self.coarse_controller, ControllerKind) and not self.coarse_controller.is_ptos,
