@@ -22,7 +22,7 @@ from rmtc_hil.cli import main as cli_main
 from rmtc_hil.config.daemon import CoarseLimits, Pacing, SafetyConfig, default_socket_path
 from rmtc_hil.core.moves import MovePlant, MoveQueue
 from rmtc_hil.core.safety import FaultReason, Supervisor
-from rmtc_hil.edge.ctl import CtlCommand, CtlServer, parse_request, request
+from rmtc_hil.edge.ctl import CtlCommand, CtlRequest, CtlServer, parse_request, request
 from rmtc_hil.edge.loop import FixedRateLoop, MonotonicClock
 from rmtc_hil.errors import CtlError, MoveRejected, SafetyTrip
 
@@ -227,33 +227,37 @@ def test_queue_full_is_refused_at_once(sock_path: str) -> None:
                      "error": "command queue full (the control loop is not taking commands); try again"}
         assert server.poll() is None  # the withdrawn one is skipped, the refused one never queued
         # stop and disable have their own queue: a full one never refuses them
-        got: list[dict[str, object]] = []
-        t = threading.Thread(target=lambda: got.append(request(sock_path, {"cmd": "disable"})))
-        t.start()
-        req = None
-        for _ in range(400):
-            req = server.poll()
-            if req is not None:
-                break
-            threading.Event().wait(0.005)
-        assert req is not None and req.cmd is CtlCommand.DISABLE
+        got, t = _request_in_thread(sock_path, {"cmd": "disable"})
+        req = _poll_until_taken(server)
+        assert req.cmd is CtlCommand.DISABLE
         req.ok(mode="disabled")
         t.join(5)
         assert got == [{"ok": True, "cmd": "disable", "mode": "disabled"}]
 
 
+def _request_in_thread(path: str, obj: dict[str, object]) -> tuple[list[dict[str, object]], threading.Thread]:
+    """Send ``obj`` from a client thread; its reply lands in the returned list."""
+    replies: list[dict[str, object]] = []
+    t = threading.Thread(target=lambda: replies.append(request(path, obj)))
+    t.start()
+    return replies, t
+
+
+def _poll_until_taken(server: CtlServer) -> CtlRequest:
+    """The loop's side: poll (as each cycle does) until a request arrives, at most ~2 s."""
+    for _ in range(400):
+        req = server.poll()
+        if req is not None:
+            return req
+        threading.Event().wait(0.005)
+    raise AssertionError("no request reached the loop")
+
+
 def test_loop_answers_from_its_thread(sock_path: str) -> None:
     with CtlServer(sock_path, reply_timeout_s=2.0) as server:
-        replies: list[dict[str, object]] = []
-        t = threading.Thread(target=lambda: replies.append(request(sock_path, {"cmd": "stop"})))
-        t.start()
-        req = None
-        for _ in range(400):
-            req = server.poll()
-            if req is not None:
-                break
-            threading.Event().wait(0.005)
-        assert req is not None and req.cmd is CtlCommand.STOP
+        replies, t = _request_in_thread(sock_path, {"cmd": "stop"})
+        req = _poll_until_taken(server)
+        assert req.cmd is CtlCommand.STOP
         req.ok(note="taken")
         t.join(5)
         assert replies == [{"ok": True, "cmd": "stop", "note": "taken"}]
