@@ -34,11 +34,9 @@ class _SignalRouter:
         self.closing_count = 0
         self.closing = False
         self.raised = False
-        self.received: list[str] = []
 
     def handler(self, signum: int, frame: FrameType | None) -> None:
         name = signal.Signals(signum).name
-        self.received.append(name)
         if self.on_first is not None:
             self.running_count += 1
             if self.running_count == 1 or self.on_second is None:
