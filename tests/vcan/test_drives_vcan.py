@@ -181,14 +181,19 @@ def test_odrive_against_emulator_process(emulator_process: None) -> None:
         group.configure()
         group.enable(SLOW)
         y0 = [d.read().position_m for d in group.drives]
-        t_end = time.monotonic() + 1.0
-        while time.monotonic() < t_end:
-            now = time.monotonic_ns()
-            for d in group.drives:
-                d.write(2.0, now)
-            group.transport.receive_until(now + 2_000_000, lambda: False)
-        y1 = [d.read().position_m for d in group.drives]
-        assert all(b > a for a, b in zip(y0, y1, strict=True)) and not group.any_fault
+        # torque until both stages have moved (the guest CPU is emulated: up to 5 s, usually < 1 s)
+        t_end = time.monotonic() + 5.0
+        y1 = y0
+        while time.monotonic() < t_end and not all(b > a for a, b in zip(y0, y1, strict=True)):
+            t_burst = time.monotonic() + 0.2
+            while time.monotonic() < t_burst:
+                now = time.monotonic_ns()
+                for d in group.drives:
+                    d.write(2.0, now)
+                group.transport.receive_until(now + 2_000_000, lambda: False)
+            y1 = [d.read().position_m for d in group.drives]
+        faults = [(d.name, d.fault_reason) for d in group.drives if d.fault_reason]
+        assert all(b > a for a, b in zip(y0, y1, strict=True)) and not group.any_fault, (y0, y1, faults)
         group.disable()
     finally:
         group.close()
