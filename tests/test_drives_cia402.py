@@ -103,14 +103,25 @@ def test_enable_walks_the_state_machine(rig: Rig) -> None:
 
 
 def test_a_fault_at_start_up_is_refused_unless_the_operator_clears_it(rig: Rig) -> None:
-    """A drive already in FAULT: never reset implicitly (it was, with no event and no count)."""
-    rig.drive.configure()
+    """A drive already in FAULT before we touch it: never reset implicitly (it was, with no event
+    and no count)."""
     rig.node.state = co.Cia402State.FAULT
+    rig.drive.configure()
     with pytest.raises(DriveFault,
-                       match=r"in FAULT when enabling \(statusword 0x....\); not cleared: .*--clear-faults"):
+                       match=r"in FAULT before start-up \(statusword 0x....\); not cleared: .*--clear-faults"):
         rig.drive.enable(2.0)
     assert 0x80 not in [cw for cw, _ in rig.node.rpdos]  # no fault reset was sent
     assert rig.drive.cleared_at_start is None and rig.drive.state is not DriveState.ENABLED
+
+
+def test_a_fault_that_arises_during_our_start_up_is_reset(rig: Rig) -> None:
+    """E.g. the drive's heartbeat consumer timing out between configure and enable on a loaded host:
+    the start-up sequence's own doing, reset once as before (and not counted as an operator's clear)."""
+    rig.drive.configure()
+    rig.node.state = co.Cia402State.FAULT
+    rig.drive.enable(2.0)
+    assert rig.drive.state is DriveState.ENABLED and 0x80 in [cw for cw, _ in rig.node.rpdos]
+    assert rig.drive.cleared_at_start is None
 
 
 def test_enable_resets_a_fault_once_when_told_to(rig: Rig) -> None:

@@ -134,6 +134,8 @@ class FakeCia402Node(_Threaded):
             self.send(tx, co.encode_sdo_download_response(req.index, req.subindex))
         elif req.kind is co.SdoKind.UPLOAD_REQUEST:
             self.sdo_log.append(("r", req.index, req.subindex, 0))
+            if key == (0x6041, 0):  # the live statusword
+                self.od[key] = co.statusword_for_state(self.state)
             if key not in self.od:
                 self.send(tx, co.encode_sdo_abort(req.index, req.subindex, co.SDO_ABORT_NO_OBJECT))
                 return

@@ -34,7 +34,7 @@ def test_a_faulted_drive_at_start_up_is_an_error(tmp_path: Path) -> None:
     proc = _demo("--config", str(_faulted_config(tmp_path)), "--json")
     assert proc.returncode != 0 and proc.stdout == ""
     lines = [ln for ln in proc.stderr.splitlines() if "error" in ln]
-    assert lines == [lines[-1]] and "fine (node 2): in FAULT when enabling" in lines[0], proc.stderr
+    assert lines == [lines[-1]] and "fine (node 2): in FAULT before start-up" in lines[0], proc.stderr
     assert "--clear-faults" in lines[0] and "Traceback" not in proc.stderr
 
 

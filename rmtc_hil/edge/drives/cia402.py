@@ -247,6 +247,7 @@ class Cia402Drive:
         self._state = DriveState.UNCONFIGURED
         self._fault_reason: str | None = None
         self.cleared_at_start: str | None = None
+        self._fault_before_start: str | None = None  #: set by configure(): the drive was faulted already
         # latest drive-side information
         self.statusword: int | None = None
         self.nmt_state: co.NmtState | None = None
@@ -377,6 +378,15 @@ class Cia402Drive:
                 raise DriveError(
                     f"{self.name}: node {self.node_id} device type 0x{device_type:08X} is not a CiA 402 drive"
                 )
+            # a fault the drive is in before we touch it is the operator's to clear (enable() refuses it);
+            # one that arises during our own start-up (e.g. its heartbeat consumer timing out between
+            # configure and enable on a loaded host) is reset there, as the start-up sequence's own
+            sw = int(self._sdo_read(node, co.OD_STATUSWORD))
+            try:
+                faulted = co.state_from_statusword(sw) in (co.Cia402State.FAULT, co.Cia402State.FAULT_REACTION_ACTIVE)
+            except ProtocolError:
+                faulted = False
+            self._fault_before_start = f"statusword 0x{sw:04X}{self._emcy_suffix()}" if faulted else None
             rated = int(self._sdo_read(node, co.OD_MOTOR_RATED_TORQUE))
             if rated != self.scaling.rated_torque_mnm:
                 raise DriveError(
@@ -515,12 +525,13 @@ class Cia402Drive:
                 break
             if state is co.Cia402State.FAULT and not cw & co.CW_FAULT_RESET_BIT:
                 what = f"statusword 0x{self.statusword or 0:04X}{self._emcy_suffix()}"
-                if not clear_faults and resets == 0:
+                if not clear_faults and resets == 0 and self._fault_before_start is not None:
                     raise DriveFault(
-                        f"{self.name} (node {self.node_id}): in FAULT when enabling ({what}); not cleared: find "
-                        "the cause, then start with --clear-faults (or `rmtc-hil ctl clear` on a running daemon)"
+                        f"{self.name} (node {self.node_id}): in FAULT before start-up ({self._fault_before_start}); "
+                        "not cleared: find the cause, then start with --clear-faults (or `rmtc-hil ctl clear` on "
+                        "a running daemon)"
                     )
-                if resets == 0:
+                if resets == 0 and (clear_faults or self._fault_before_start is not None):
                     self.cleared_at_start = what
                 if resets >= 1:
                     raise DriveFault(
