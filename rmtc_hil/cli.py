@@ -35,23 +35,6 @@ def finite_float(text: str) -> float:
     return v
 
 
-def positive_float(text: str) -> float:
-    v = finite_float(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected an integer > 0, got {text!r}")
-    return v
-
-
 def bounded_float(lo: float, hi: float, *, lo_open: bool = False) -> Callable[[str], float]:
     """A finite number in [lo, hi] (or (lo, hi] with ``lo_open``): every physical argument has a bound,
     so 1e308 is a one-line error, not an overflow traceback or an absurd result with exit 0."""

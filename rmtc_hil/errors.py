@@ -7,6 +7,22 @@ Every error the package raises on purpose derives from :class:`RmtcError`. The C
 from __future__ import annotations
 
 
+def short_repr(x: object, n: int = 80, *, small_containers: bool = False) -> str:
+    """``repr(x)`` for an error message, at most ``n`` characters, built without ever repr-ing a huge
+    value whole: a string is cut first, an integer of more than 256 bits is named by its size, and a
+    list, tuple, dict or set is named by its length (``small_containers``: one of at most 8 items,
+    from a depth-bounded source such as a config file, is shown as it is)."""
+    if isinstance(x, str):
+        text = repr(x[: n + 1])
+    elif isinstance(x, int) and not isinstance(x, bool) and x.bit_length() > 256:
+        text = f"<an integer of {x.bit_length()} bits>"
+    elif isinstance(x, list | tuple | dict | set):
+        text = repr(x) if small_containers and len(x) <= 8 else f"<a {type(x).__name__} of {len(x)} items>"
+    else:
+        text = repr(x)
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
 class RmtcError(Exception):
     """Base of every error raised on purpose by rmtc-hil."""
 

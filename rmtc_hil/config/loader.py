@@ -25,7 +25,7 @@ from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
 import yaml
 
-from rmtc_hil.errors import ConfigError
+from rmtc_hil.errors import ConfigError, short_repr
 
 T = TypeVar("T")
 
@@ -287,14 +287,7 @@ def _depth_ok(node: Any) -> bool:
 
 
 def _short(x: Any, n: int = 80) -> str:
-    """A repr cut to ``n`` characters, built from a cut value (never the whole of a huge one)."""
-    if isinstance(x, str):
-        text = repr(x[: n + 1])
-    elif isinstance(x, list | tuple | dict | set):
-        text = f"<a {type(x).__name__} of {len(x)} items>" if len(x) > 8 else repr(x)
-    else:
-        text = repr(x)
-    return text if len(text) <= n else text[: n - 1] + "…"
+    return short_repr(x, n, small_containers=True)  # a config is at most MAX_DEPTH deep
 
 
 def read_yaml(path: str | Path) -> Any:

@@ -62,6 +62,7 @@ from typing import Any
 
 from rmtc_hil.edge.rt import demote_current_thread
 from rmtc_hil.errors import CtlError
+from rmtc_hil.errors import short_repr as _short
 
 MAX_LINE = 4096  #: bytes per request line
 MAX_CONNECTIONS = 32  #: connections served at once
@@ -175,19 +176,6 @@ def _number(x: Any) -> float | None:
     except OverflowError:
         return None
     return v if math.isfinite(v) else None
-
-
-def _short(x: Any, n: int = 80) -> str:
-    """repr of ``x`` cut to ``n`` characters, built from a cut (a huge value is never repr-ed whole)."""
-    if isinstance(x, str):
-        text = repr(x[: n + 1])
-    elif isinstance(x, int) and not isinstance(x, bool) and x.bit_length() > 256:
-        text = f"<an integer of {x.bit_length()} bits>"
-    elif isinstance(x, list | dict):
-        text = f"<a JSON {'array' if isinstance(x, list) else 'object'} of {len(x)} items>"
-    else:
-        text = repr(x)
-    return text if len(text) <= n else text[: n - 1] + "…"
 
 
 class CtlServer:
