@@ -81,16 +81,31 @@ def out_file(text: str) -> str:
     return text
 
 
-def in_file(text: str) -> str:
-    """A file to read: not an empty path (which would silently mean a default)."""
-    if not text.strip():
-        raise argparse.ArgumentTypeError("expected a file path, got an empty one")
-    return text
-
-
 def out_dir(text: str) -> str:
     if not text.strip():
         raise argparse.ArgumentTypeError("expected a directory path, got an empty one")
+    return text
+
+
+def config_arg(text: str) -> str:
+    """A CONFIG argument: a YAML file, or the name of a packaged config (``demo``, ``paper/case3``)."""
+    from rmtc_hil.config.resources import resolve_config
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a config file or a packaged config name, got an empty one")
+    try:
+        return str(resolve_config(text))
+    except RmtcError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def channel_arg(text: str) -> str:
+    from rmtc_hil.config.drives import check_channel
+
+    try:
+        check_channel(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("channel: ")) from None
     return text
 
 
@@ -121,6 +136,17 @@ def _add_rerun(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", metavar="ADDR", help="stream to a running Rerun viewer on this machine")
 
 
+def _add_bus(p: argparse.ArgumentParser) -> None:
+    """--interface/--channel/--bitrate: over the config's drives.interface/channel/bitrate, which are
+    over python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, ~/.canrc)."""
+    p.add_argument("--interface", choices=["socketcan", "virtual"], default=None,
+                   help="python-can interface (over the config's, then python-can's CAN_INTERFACE / ~/.canrc)")
+    p.add_argument("--channel", type=channel_arg, default=None, metavar="NAME",
+                   help="CAN channel: can0, vcan0, or a virtual bus name (over the config's, then python-can's)")
+    p.add_argument("--bitrate", type=bounded_int(10_000, 1_000_000), default=None, metavar="BIT/S",
+                   help="nominal bitrate; socketcan's is the kernel's (ip link): checked, a warning if it differs")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rmtc-hil", description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="version", version=f"rmtc-hil {__version__}")
@@ -143,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(module="trajectory")
 
     p = sub.add_parser("simulate", help="offline closed-loop simulation of a move")
-    p.add_argument("config", metavar="CONFIG")
+    p.add_argument("config", type=config_arg, metavar="CONFIG")
     p.add_argument("--controller", default=None,
                    help="rmtc, rmtc-ff, pd, pd-po, ptos, ptos-continuous (default: the config's)")
     p.add_argument("--drive-timing", default=None, metavar="NAME",
@@ -166,15 +192,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(module="reproduce")
 
     p = sub.add_parser("emulate", help="plant emulator on the CAN bus")
-    p.add_argument("config", metavar="CONFIG")
-    p.add_argument("--interface", default=None, help="python-can interface (socketcan, virtual)")
-    p.add_argument("--channel", default=None, help="CAN channel (vcan0, can0, ...)")
+    p.add_argument("config", type=config_arg, metavar="CONFIG")
+    _add_bus(p)
     p.add_argument("--duration", type=seconds_arg, default=None, help="stop after S seconds")
     _add_rerun(p)
     p.set_defaults(module="emulate")
 
     p = sub.add_parser("run", help="the control daemon on the configured bus")
-    p.add_argument("config", metavar="CONFIG")
+    p.add_argument("config", type=config_arg, metavar="CONFIG")
+    _add_bus(p)
     p.add_argument("--socket", type=socket_path, default=None, metavar="PATH", help="control socket path")
     p.add_argument("--duration", type=seconds_arg, default=None, help="stop after S seconds")
     p.add_argument("--clear-faults", action="store_true",
@@ -189,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop", action="store_true",
                    help="keep moving (the scripted moves over and over) until Ctrl-C or --duration: to watch "
                         "live with --viewer or --connect")
-    p.add_argument("--config", type=in_file, default=None, help="demo config (default: the packaged configs/demo.yaml)")
+    p.add_argument("--config", type=config_arg, default=None,
+                   help="demo config: a file or a packaged name (default: the packaged demo)")
     p.add_argument("--json", action="store_true")
     _add_rerun(p)
     p.set_defaults(module="demo")
@@ -203,7 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(module="ctl")
 
     p = sub.add_parser("identify", help="identify H, c and Coulomb friction")
-    p.add_argument("config", nargs="?", default=None, metavar="CONFIG")
+    p.add_argument("config", nargs="?", type=config_arg, default=None, metavar="CONFIG")
+    _add_bus(p)
     p.add_argument("--stage", choices=["coarse", "fine"], default=None)
     p.add_argument("--recording", default=None, metavar="FILE", help=".rrd or CSV (t, u, y) to fit offline")
     p.add_argument("--out", type=out_file, default=None, metavar="FILE.yaml")
@@ -223,11 +251,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="control-loop timing benchmark against the emulator")
     p.add_argument("--seconds", type=bounded_float(0.01, 3600.0), default=10.0,
                    help="seconds of random moves, 0.01 to 3600")
-    p.add_argument("--config", type=in_file, default=None, help="config (default: the packaged configs/demo.yaml)")
+    p.add_argument("--config", type=config_arg, default=None,
+                   help="config: a file or a packaged name (default: the packaged demo)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--floor", action="store_true", help="also measure this machine's no-op loop floor")
     p.add_argument("--sink", choices=["null", "rerun"], default="null", help="telemetry sink during the run")
     p.set_defaults(module="bench")
+
+    p = sub.add_parser("configs", help="list the packaged configs, or print one to copy and edit")
+    p.add_argument("action", choices=["list", "show"], help="list: names and summaries; show: print NAME's YAML")
+    p.add_argument("name", nargs="?", default=None, metavar="NAME", help="a packaged config name, e.g. paper/case3")
+    p.add_argument("--json", action="store_true", help="list: one JSON object (names, files, summaries)")
+    p.set_defaults(module="configs")
     return parser
 
 

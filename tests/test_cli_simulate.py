@@ -182,7 +182,7 @@ def test_config_errors_are_one_line(capsys: pytest.CaptureFixture[str], tmp_path
 
 def test_missing_config_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     err = _fails(capsys, str(tmp_path / "none.yaml"))
-    assert "none.yaml: file not found" in err
+    assert "none.yaml: no such file, and no packaged config of that name" in err
 
 
 def test_human_output(capsys: pytest.CaptureFixture[str]) -> None:

@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rmtc_hil.config.scaling import default_scaling_path, load_scaling
 from rmtc_hil.core.protocol import busload as bl
 from rmtc_hil.core.protocol import cia402 as c
 from rmtc_hil.core.protocol import odrive as o
@@ -161,7 +162,7 @@ def test_eds_profile_values(od: Any) -> None:
     m = c.ModeOfOperation
     csx = (m.CYCLIC_SYNC_POSITION, m.CYCLIC_SYNC_VELOCITY, m.CYCLIC_SYNC_TORQUE)
     assert od[0x6502].default == c.supported_modes_mask(csx)
-    coarse = sc.load_scaling(sc.default_scaling_path(sc.DriveFamily.CIA402)).axis("coarse")
+    coarse = load_scaling(default_scaling_path(sc.DriveFamily.CIA402)).axis("coarse")
     assert od[0x6076].default == coarse.rated_torque_mnm
     assert od[0x6072].default == coarse.max_torque_permille
     assert od[0x608F][1].default == coarse.encoder_counts_per_rev
@@ -175,7 +176,7 @@ def test_eds_profile_values(od: Any) -> None:
 
 @pytest.mark.parametrize("family", list(sc.DriveFamily))
 def test_scaling_tables_load(family: sc.DriveFamily) -> None:
-    table = sc.load_scaling(sc.default_scaling_path(family))
+    table = load_scaling(default_scaling_path(family))
     assert table.family is family
     assert set(table.axes) == {"coarse", "fine"}
     for axis in table.axes.values():
@@ -183,7 +184,7 @@ def test_scaling_tables_load(family: sc.DriveFamily) -> None:
 
 
 def test_scaling_cia402_numbers() -> None:
-    a = sc.load_scaling(sc.default_scaling_path(sc.DriveFamily.CIA402)).axis("coarse")
+    a = load_scaling(default_scaling_path(sc.DriveFamily.CIA402)).axis("coarse")
     assert a.counts_per_m == pytest.approx(131072 / 0.010)  # 17 bit, 10 mm lead
     assert a.counts_from_position_m(0.010) == 131072
     assert a.position_m_from_counts(131072) == pytest.approx(0.010)
@@ -202,7 +203,7 @@ def test_scaling_cia402_numbers() -> None:
 
 
 def test_scaling_odrive_numbers() -> None:
-    a = sc.load_scaling(sc.default_scaling_path(sc.DriveFamily.ODRIVE)).axis("fine")
+    a = load_scaling(default_scaling_path(sc.DriveFamily.ODRIVE)).axis("fine")
     assert a.turns_per_m == pytest.approx(100.0)
     assert a.turns_from_position_m(0.05) == pytest.approx(5.0)
     assert a.position_m_from_turns(5.0) == pytest.approx(0.05)
@@ -214,7 +215,7 @@ def test_scaling_odrive_numbers() -> None:
     with pytest.raises(ValueRangeError):
         a.turns_from_position_m(math.nan)
     with pytest.raises(ValueRangeError):
-        sc.load_scaling(sc.default_scaling_path(sc.DriveFamily.ODRIVE)).axis("middle")
+        load_scaling(default_scaling_path(sc.DriveFamily.ODRIVE)).axis("middle")
 
 
 def test_scaling_rejects_bad_tables(tmp_path: Path) -> None:
@@ -222,20 +223,20 @@ def test_scaling_rejects_bad_tables(tmp_path: Path) -> None:
     p.write_text("family: cia402\naxes:\n  x:\n    encoder_counts_per_rev: 0\n    lead_m_per_rev: 0.01\n"
                  "    torque_nm_per_v: 0.1\n    rated_torque_nm: 1.0\n    max_torque_nm: 2.0\n")
     with pytest.raises(ConfigError, match="encoder_counts_per_rev"):
-        sc.load_scaling(p)
+        load_scaling(p)
     p.write_text("family: cia402\naxes:\n  x:\n    encoder_counts_per_rev: 4\n    lead_m_per_rev: 0.01\n"
                  "    torque_nm_per_v: 0.1\n    rated_torque_nm: 1.0\n    max_torque_nm: 2.0\n    colour: red\n")
     with pytest.raises(ConfigError, match="colour"):
-        sc.load_scaling(p)
+        load_scaling(p)
     p.write_text("family: canbus\naxes: {}\n")
     with pytest.raises(ConfigError, match="family"):
-        sc.load_scaling(p)
+        load_scaling(p)
 
 
 @settings(max_examples=300, deadline=None)
 @given(x=st.floats(min_value=-0.5, max_value=0.5))
 def test_position_round_trip_within_one_count(x: float) -> None:
-    a = sc.load_scaling(sc.default_scaling_path(sc.DriveFamily.CIA402)).axis("fine")
+    a = load_scaling(default_scaling_path(sc.DriveFamily.CIA402)).axis("fine")
     assert abs(a.position_m_from_counts(a.counts_from_position_m(x)) - x) <= 0.5 * a.resolution_m + 1e-15
 
 

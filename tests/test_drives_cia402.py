@@ -11,8 +11,8 @@ import pytest
 from test_drives_fakes import FakeCia402Node
 
 from rmtc_hil.config.drives import AxisDriveConfig, DriveProtocol, DrivesConfig, Interface
+from rmtc_hil.config.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.core.protocol import cia402 as co
-from rmtc_hil.core.protocol.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.edge.drives.base import Drive, DriveState
 from rmtc_hil.edge.drives.cia402 import Cia402Drive, Cia402Master, Cia402Options, emcy_text
 from rmtc_hil.edge.drives.factory import build_drive_group

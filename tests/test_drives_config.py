@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rmtc_hil.config.drives import DriveProtocol, DrivesConfig, Interface
+from rmtc_hil.config.drives import DriveProtocol, DrivesConfig
 from rmtc_hil.config.loader import build
 from rmtc_hil.errors import ConfigError
 
@@ -13,8 +13,9 @@ BASE = {"protocol": "cia402", "axes": [{"name": "coarse", "node_id": 1}, {"name"
 
 def test_defaults_and_scaling_lookup() -> None:
     cfg = build(DrivesConfig, BASE)
-    assert cfg.protocol is DriveProtocol.CIA402 and cfg.interface is Interface.VIRTUAL
-    assert cfg.bitrate == 1_000_000 and cfg.master_node_id == 0x7F
+    # no bus named anywhere: nothing defaults to an in-process bus
+    assert cfg.protocol is DriveProtocol.CIA402 and cfg.interface is None and cfg.channel is None
+    assert cfg.bitrate is None and cfg.master_node_id == 0x7F
     assert cfg.axis_scaling(cfg.axes[0]).rated_torque_mnm == 637
 
 

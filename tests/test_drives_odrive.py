@@ -11,8 +11,8 @@ import pytest
 from test_drives_fakes import FakeODrive
 
 from rmtc_hil.config.drives import AxisDriveConfig, DriveProtocol, DrivesConfig, Interface
+from rmtc_hil.config.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.core.protocol import odrive as od
-from rmtc_hil.core.protocol.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.edge.drives.base import Drive, DriveState
 from rmtc_hil.edge.drives.factory import build_drive_group
 from rmtc_hil.edge.drives.odrive import ODriveDrive, ODriveOptions, odrive_error_text

@@ -622,7 +622,9 @@ def test_emulate_command_runs_and_summarises(capsys) -> None:
     assert err.out == ""
     last = err.err.strip().splitlines()[-1]
     assert last.startswith("rmtc-hil emulate: {") and '"family":"odrive"' in last
-    assert main(["emulate", str(ROOT / "configs" / "missing.yaml")]) == 2
+    with pytest.raises(SystemExit) as missing:
+        main(["emulate", str(ROOT / "configs" / "missing.yaml")])
+    assert missing.value.code == 2 and "missing.yaml: no such file" in capsys.readouterr().err
 
 
 def test_emulate_rrd_records_the_true_plant_state(tmp_path, virtual_channel) -> None:

@@ -167,7 +167,8 @@ def test_an_empty_config_path_is_not_the_default(capsys: pytest.CaptureFixture[s
     for argv in (["demo", "--config", ""], ["bench", "--config", ""]):
         with pytest.raises(SystemExit) as info:
             main(argv)
-        assert info.value.code == 2 and "expected a file path, got an empty one" in capsys.readouterr().err
+        assert info.value.code == 2 and "expected a config file or a packaged config name, got an empty one" in (
+            capsys.readouterr().err)
 
 
 def test_reproduce_refuses_a_directory_with_other_things_in_it(tmp_path: Path,

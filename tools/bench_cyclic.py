@@ -39,10 +39,10 @@ import canopen
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rmtc_hil.config.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.core.protocol import busload
 from rmtc_hil.core.protocol import cia402 as co
 from rmtc_hil.core.protocol import odrive as od
-from rmtc_hil.core.protocol.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.edge.drives.base import DriveState
 from rmtc_hil.edge.drives.cia402 import DEFAULT_EDS, Cia402Drive, Cia402Master
 from rmtc_hil.edge.drives.odrive import ODriveDrive

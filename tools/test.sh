@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's one test command (README, .ci/run): installs what it needs, then runs
-# lint + types + the test suite on the host, then the vcan suite inside a small VM.
+# lint + types + the test suite on the host, then the wheel in a fresh venv outside the checkout
+# (tools/test-wheel.sh), then the vcan suite inside a small VM.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -10,6 +11,9 @@ export MPLBACKEND=Agg RERUN_ANALYTICS=0 RERUN_ANALYTICS_ENABLED=false
 "$VENV/bin/ruff" check rmtc_hil tests tools
 "$VENV/bin/mypy" rmtc_hil
 "$VENV/bin/python" -m pytest -q "$@"
+
+# --- the wheel, installed in a fresh venv outside the checkout (demo, simulate, bench --floor) ------
+tools/test-wheel.sh
 
 # --- vcan suite: tests/vcan on a real SocketCAN vcan0 inside a throw-away qemu VM ----------------
 # (the host run above collects them and skips them with a reason). RMTC_REQUIRE_VCAN=1 turns a

@@ -22,6 +22,7 @@ from typing import Any
 from rmtc_hil import __version__
 from rmtc_hil.app.daemon import Daemon, Law
 from rmtc_hil.config.daemon import ReferenceTime
+from rmtc_hil.config.drives import BusOverride, Interface
 from rmtc_hil.config.system import GainDesign, SystemConfig
 from rmtc_hil.core.analysis import LoopAnalysis, analyse
 from rmtc_hil.core.controllers import NominalModel, TrackingController, make_controller, q_text
@@ -102,6 +103,16 @@ def check_stability(cfg: SystemConfig) -> LoopAnalysis:
     return an
 
 
+def bus_override(args: Any) -> BusOverride:
+    """The command line's --interface/--channel/--bitrate (argparse attributes; absent = not given)."""
+    interface = getattr(args, "interface", None)
+    return BusOverride(
+        interface=Interface(interface) if interface is not None else None,
+        channel=getattr(args, "channel", None),
+        bitrate=getattr(args, "bitrate", None),
+    )
+
+
 def build_moves(cfg: SystemConfig) -> MoveQueue:
     c = cfg.control
     lim = cfg.safety.coarse
@@ -126,8 +137,8 @@ def recording_metadata(cfg: SystemConfig, source: str, analysis: LoopAnalysis | 
         "dual_stage": cfg.dual,
         "nmc": cfg.control.nmc.enabled,
         "protocol": cfg.drives.protocol.value,
-        "interface": cfg.drives.interface.value,
-        "channel": cfg.drives.channel,
+        "interface": cfg.drives.bus.interface.value,
+        "channel": cfg.drives.bus.channel,
         "start_time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "config": _plain(asdict(cfg)),
     }
@@ -225,8 +236,8 @@ def start_drives(
             raise RmtcError("this config has no emulator section")
         from rmtc_hil.edge.emulator.emulator import Emulator
 
-        emulator = Emulator.open(cfg.emulator, cfg.emulator.resolve_scaling(), cfg.drives.interface.value,
-                                 cfg.drives.channel)
+        emulator = Emulator.open(cfg.emulator, cfg.emulator.resolve_scaling(), cfg.drives.bus.interface.value,
+                                 cfg.drives.bus.channel)
         closers.append(emulator.close)
         emulator.start_background()
     group = build_drive_group(cfg.drives)

@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     s = cfg.script
     plan = (f"{n_moves} moves" if not s.loop else
             f"{n_moves} moves over and over, " + (f"for {s.duration_s:g} s" if s.duration_s else "until Ctrl-C"))
-    info(f"rmtc-hil demo: {cfg.drives.protocol.value} dual stage on virtual bus {cfg.drives.channel!r}, {plan}")
+    info(f"rmtc-hil demo: {cfg.drives.protocol.value} dual stage on virtual bus {cfg.drives.bus.channel!r}, {plan}")
     t0 = time.monotonic()
     with build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="demo",
                       clear_faults=args.clear_faults) as system:

@@ -11,6 +11,7 @@ SIGUSR2 adds a one-sample encoder glitch of 100 µm on every stage.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -57,6 +58,10 @@ def attach_recorder(emu: Emulator, sink: TelemetrySink) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config, scaling = load_emulator_config(args.config)
+    bus = config.bus
+    config = dataclasses.replace(config, bus=dataclasses.replace(
+        bus, interface=args.interface or bus.interface, channel=args.channel or bus.channel,
+        bitrate=args.bitrate or bus.bitrate))
     sink: TelemetrySink | None = None
     if args.rrd or args.viewer or args.connect:
         from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink  # Rerun in its own process
@@ -66,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         sink.set_metadata({"source": "emulate", "config": args.config, "family": config.family.value,
                            "clock": config.clock.value, "seed": config.seed})
     try:
-        emu = Emulator.open(config, scaling, interface=args.interface, channel=args.channel)
+        emu = Emulator.open(config, scaling)
     except BaseException:
         if sink is not None:
             sink.close()
@@ -84,9 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     previous.update({s: signal.signal(s, on_fault) for s in (signal.SIGUSR1, signal.SIGUSR2)})
-    iface = args.interface or config.bus.interface
-    chan = args.channel or config.bus.channel
-    print(f"rmtc-hil emulate: {len(config.stages)} {config.family.value} drive(s) on {iface}:{chan}, "
+    print(f"rmtc-hil emulate: {len(config.stages)} {config.family.value} drive(s) on "
+          f"{config.bus.interface}:{config.bus.channel}, "
           f"{config.clock.value} clock", file=sys.stderr, flush=True)
     try:
         _loop(emu, stop, args.duration, requests)

@@ -491,9 +491,11 @@ def _stage_setup(
 
 
 def run_on_bus(args: argparse.Namespace) -> int:
-    from rmtc_hil.config.system import load_system
+    from rmtc_hil.app.compose import bus_override
+    from rmtc_hil.config.system import load_system, refuse_virtual_without_emulator
 
-    cfg = load_system(args.config)
+    cfg = load_system(args.config, bus=bus_override(args))
+    refuse_virtual_without_emulator(cfg, "identify")
     names = [a.name for a in cfg.drives.axes]
     stages = [args.stage] if args.stage else names
     for s in stages:

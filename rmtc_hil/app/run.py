@@ -11,14 +11,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from rmtc_hil.app.compose import build_system
+from rmtc_hil.app.compose import build_system, bus_override
 from rmtc_hil.app.output import info
-from rmtc_hil.config.system import load_system
+from rmtc_hil.config.system import load_system, refuse_virtual_without_emulator
 from rmtc_hil.edge.ctl import CtlServer
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_system(args.config)
+    cfg = load_system(args.config, bus=bus_override(args))
+    refuse_virtual_without_emulator(cfg, "run")
     if args.socket is not None:
         cfg = dataclasses.replace(cfg, ctl=dataclasses.replace(cfg.ctl, socket_path=args.socket))
     # the control socket is claimed before any drive is touched: a second `run` on the same socket is
@@ -35,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
         system._closers.append(server.close)
         system.daemon.ctl = server
         server.ready = True
-        info(f"rmtc-hil run: {cfg.drives.protocol.value} on {cfg.drives.interface.value}:{cfg.drives.channel}, "
+        info(f"rmtc-hil run: {cfg.drives.protocol.value} on {cfg.drives.bus.interface.value}:{cfg.drives.bus.channel}, "
              f"{len(cfg.drives.axes)} axes, control socket {server.path}")
         info(system.control_line())
         if system.rt_report is not None:

@@ -3,9 +3,9 @@
 Example (YAML)::
 
     drives:
-      interface: socketcan        # or virtual
-      channel: vcan0
-      bitrate: 1000000
+      interface: socketcan        # or virtual; unset: --interface, else python-can's own config
+      channel: vcan0              # unset: --channel, else python-can's own config
+      bitrate: 1000000            # unset: --bitrate, else 1 Mbit/s
       protocol: cia402            # or odrive
       scaling_file: null          # default drivers/<protocol>/scaling.yaml
       axes:
@@ -13,17 +13,28 @@ Example (YAML)::
         - {name: fine, node_id: 2, max_torque_nm: 1.0, software_limits_m: [-0.001, 0.001]}
 
 Times are seconds; the CiA 402 objects get milliseconds / microseconds (rounded) at configure time.
+
+Which bus. The command line's ``--interface``/``--channel``/``--bitrate`` win over the YAML keys,
+which win over python-can's own configuration (the ``CAN_INTERFACE``, ``CAN_CHANNEL``,
+``CAN_BITRATE`` and ``CAN_CONFIG`` environment variables, then ``~/can.conf``, ``/etc/can.conf``,
+``~/.can``, ``~/.canrc``; consulted only if the interface or the channel is still unset).
+:meth:`DrivesConfig.with_bus` applies that order once, at start-up; :attr:`DrivesConfig.bus` is the
+result. A bus that none of them names is an error, never a silent
+in-process bus.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
+from typing import Any
 
 from rmtc_hil.config.loader import field_
-from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily, default_scaling_path, load_scaling
+from rmtc_hil.config.scaling import default_scaling_path, load_scaling
+from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily
 from rmtc_hil.errors import ConfigError
 
 
@@ -32,6 +43,71 @@ class Interface(Enum):
 
     SOCKETCAN = "socketcan"
     VIRTUAL = "virtual"
+
+
+DEFAULT_BITRATE = 1_000_000  #: bit/s when nothing names one (used for bus-load figures and the socketcan check)
+DEFAULT_VIRTUAL_CHANNEL = "rmtc"
+MAX_CHANNEL_CHARS = 128  #: socketcan names are at most 15 (IFNAMSIZ); virtual bus names are free-form
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    """The bus a command opens: every value settled (see :meth:`DrivesConfig.with_bus`)."""
+
+    interface: Interface
+    channel: str
+    bitrate: int
+
+    def describe(self) -> str:
+        return f"{self.interface.value}:{self.channel} at {self.bitrate} bit/s"
+
+
+@dataclass(frozen=True)
+class BusOverride:
+    """The command line's ``--interface``/``--channel``/``--bitrate`` (None: not given)."""
+
+    interface: Interface | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+
+
+def check_channel(channel: str) -> None:
+    """A CAN channel name: a network interface name or a virtual bus name, short and printable."""
+    if not channel.strip() or len(channel) > MAX_CHANNEL_CHARS or not channel.isprintable() or "/" in channel:
+        raise ValueError(f"channel: expected a CAN channel name (can0, vcan0, ...) of at most {MAX_CHANNEL_CHARS} "
+                         f"printable characters without '/', got {channel[:40]!r}")
+
+
+def python_can_defaults() -> Mapping[str, Any]:
+    """python-can's own configuration (environment, then its config files), as python-can reads it."""
+    import can
+
+    try:
+        return dict(can.util.load_config())
+    except Exception as exc:  # a malformed ~/.canrc, CAN_CONFIG that is not JSON, an unknown interface, ...
+        raise ConfigError(f"python-can's configuration (CAN_INTERFACE / CAN_CONFIG / ~/.canrc) is unusable: "
+                          f"{str(exc)[:200]}") from None
+
+
+def _interface_from_python_can(value: Any) -> Interface:
+    try:
+        return Interface(str(value))
+    except ValueError:
+        allowed = ", ".join(i.value for i in Interface)
+        raise ConfigError(f"python-can's configuration names interface {str(value)[:40]!r}; rmtc-hil drives {allowed} "
+                          "(USB adapters such as PCAN or Kvaser work through their SocketCAN drivers on Linux)",
+                          key="drives.interface") from None
+
+
+def _bitrate_from_python_can(value: Any) -> int:
+    try:
+        v = int(value)
+    except (TypeError, ValueError):
+        v = 0
+    if not 0 < v <= 8_000_000:
+        raise ConfigError(f"python-can's configuration gives bitrate {str(value)[:40]!r}; expected bit/s in "
+                          "(0, 8000000]", key="drives.bitrate")
+    return v
 
 
 class DriveProtocol(Enum):
@@ -71,9 +147,12 @@ class AxisDriveConfig:
 class DrivesConfig:
     protocol: DriveProtocol = field_(doc="cia402 (CANopen CST, mode 10) or odrive (CAN Simple)")  # noqa: RUF009
     axes: tuple[AxisDriveConfig, ...] = field_(doc="one entry per axis, in control order")
-    interface: Interface = field_(Interface.VIRTUAL, doc="socketcan or virtual (never udp_multicast)")  # noqa: RUF009
-    channel: str = field_("rmtc", doc="vcan0 / can0, or a virtual channel name")
-    bitrate: int = field_(1_000_000, gt=0, doc="bit/s (socketcan: set with `ip link`, used for bus load)")
+    interface: Interface | None = field_(None, doc="socketcan or virtual (never udp_multicast); unset: "  # noqa: RUF009
+                                                  "--interface, else python-can's config")
+    channel: str | None = field_(None, doc="vcan0 / can0, or a virtual channel name; unset: --channel, else "
+                                           "python-can's config (virtual: 'rmtc')")
+    bitrate: int | None = field_(None, gt=0, doc="bit/s; socketcan: set with `ip link` (checked, warned if it "
+                                                 "differs); default python-can's config, else 1000000")
     scaling_file: str | None = field_(None, doc="scaling table; default drivers/<protocol>/scaling.yaml")
     eds_file: str | None = field_(None, doc="CiA 402 EDS; default drivers/cia402/rmtc_cst_drive.eds")
     cycle_period_s: float = field_(0.001, gt=0, le=1.0, doc="control/SYNC period (CiA 402 0x1006)")
@@ -89,6 +168,8 @@ class DrivesConfig:
     sync_counter: bool = field_(False, doc="SYNC with a counter byte (CiA 301 0x1019); default empty SYNC")
 
     def _validate(self) -> None:
+        if self.channel is not None:
+            check_channel(self.channel)
         if not self.axes:
             raise ValueError("axes: at least one axis is required")
         names = [a.name for a in self.axes]
@@ -107,6 +188,50 @@ class DrivesConfig:
             raise ValueError("master_heartbeat_timeout_s: must exceed master_heartbeat_period_s")
         if self.heartbeat_timeout_s <= self.heartbeat_period_s:
             raise ValueError("heartbeat_timeout_s: must exceed heartbeat_period_s")
+
+    @property
+    def bus(self) -> BusSpec:
+        """The bus to open (after :meth:`with_bus`; ConfigError if nothing named an interface)."""
+        if self.interface is None:
+            raise ConfigError("no CAN interface: set drives.interface (socketcan or virtual), pass --interface, "
+                              "or set python-can's CAN_INTERFACE / ~/.canrc", key="drives.interface")
+        channel = self.channel
+        if channel is None:
+            if self.interface is not Interface.VIRTUAL:
+                raise ConfigError(f"no CAN channel for {self.interface.value}: set drives.channel (can0, vcan0, ...), "
+                                  "pass --channel, or set python-can's CAN_CHANNEL / ~/.canrc", key="drives.channel")
+            channel = DEFAULT_VIRTUAL_CHANNEL
+        return BusSpec(self.interface, channel, self.bitrate if self.bitrate is not None else DEFAULT_BITRATE)
+
+    def with_bus(
+        self,
+        override: BusOverride | None = None,
+        python_can_config: Callable[[], Mapping[str, Any]] | None = None,
+    ) -> DrivesConfig:
+        """This config with its bus settled: ``override`` (the command line) first, then the YAML keys,
+        then python-can's own configuration (``python_can_config``, default :func:`python_can_defaults`;
+        read only if the interface or the channel is still unset, and then its bitrate too). The result
+        has ``interface`` set, or ConfigError."""
+        o = override or BusOverride()
+        interface = o.interface or self.interface
+        channel = o.channel or self.channel
+        bitrate = o.bitrate or self.bitrate
+        if interface is None or channel is None:
+            pc = (python_can_config or python_can_defaults)()
+            if interface is None and pc.get("interface") is not None:
+                interface = _interface_from_python_can(pc["interface"])
+            if channel is None and pc.get("channel") is not None:
+                channel = str(pc["channel"])
+            if bitrate is None and pc.get("bitrate") is not None:
+                bitrate = _bitrate_from_python_can(pc["bitrate"])
+        if channel is not None:
+            try:
+                check_channel(channel)
+            except ValueError as exc:
+                raise ConfigError(str(exc).removeprefix("channel: "), key="drives.channel") from None
+        out = dataclasses.replace(self, interface=interface, channel=channel, bitrate=bitrate)
+        _ = out.bus  # the error, if the bus is still unnamed, comes here at start-up
+        return out
 
     def scaling_path(self) -> Path:
         return Path(self.scaling_file) if self.scaling_file else default_scaling_path(self.protocol.family)

@@ -30,14 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rmtc_hil.config.loader import field_, load
+from rmtc_hil.config.scaling import default_scaling_path, load_scaling
 from rmtc_hil.core.plant import StageParams
-from rmtc_hil.core.protocol.scaling import (
-    AxisScaling,
-    DriveFamily,
-    ScalingTable,
-    default_scaling_path,
-    load_scaling,
-)
+from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily, ScalingTable
 from rmtc_hil.core.timing import DriveTiming, TimingPreset, resolve
 from rmtc_hil.errors import ConfigError
 

@@ -11,23 +11,26 @@ validated into frozen dataclasses at start-up.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from rmtc_hil.config.daemon import CtlConfig, LoopConfig, RtConfig, SafetyConfig
-from rmtc_hil.config.drives import DrivesConfig
+from rmtc_hil.config.drives import BusOverride, DrivesConfig, Interface
 from rmtc_hil.config.emulator import EmulatorConfig, family_timing
 from rmtc_hil.config.loader import field_, load
+from rmtc_hil.config.resources import packaged_config
 from rmtc_hil.core.controllers import ControllerGains, ControllerKind
 from rmtc_hil.core.design import GainDesign
 from rmtc_hil.core.dual import FineStageGains, NmcGains
 from rmtc_hil.core.protocol.scaling import DriveFamily
 from rmtc_hil.core.sim import Nominal
 from rmtc_hil.core.timing import DriveTiming, TimingPreset, resolve
+from rmtc_hil.errors import ConfigError
 
 __all__ = ["ControlConfig", "FineControl", "GainDesign", "ScriptConfig", "SystemConfig", "TelemetryConfig",
-           "load_system", "packaged_config"]
+           "load_system", "packaged_config", "refuse_virtual_without_emulator"]
 
 
 @dataclass(frozen=True)
@@ -154,11 +157,25 @@ class SystemConfig:
                              f"[{lo}, {hi}] m")
 
 
-def load_system(path: str | Path) -> SystemConfig:
-    """Read and validate a daemon config file (errors name the file and the key)."""
-    return load(SystemConfig, path)
+def load_system(path: str | Path, bus: BusOverride | None = None) -> SystemConfig:
+    """Read and validate a daemon config file (errors name the file and the key), and settle its bus:
+    ``bus`` (the command line) over ``drives.interface/channel/bitrate`` over python-can's own config."""
+    cfg = load(SystemConfig, path)
+    try:
+        drives = cfg.drives.with_bus(bus)
+    except ConfigError as exc:
+        raise ConfigError(str(exc), file=str(path)) from None
+    return dataclasses.replace(cfg, drives=drives)
 
 
-def packaged_config(name: str) -> Path:
-    """A config shipped in the repository's configs/ folder (e.g. ``demo.yaml``)."""
-    return Path(__file__).resolve().parents[2] / "configs" / name
+def refuse_virtual_without_emulator(cfg: SystemConfig, command: str) -> None:
+    """``run``/``identify`` on real drives: a virtual bus with no emulator on it has no drives, so the
+    first SDO would time out with "node 1 did not answer" and send the user off to check wiring."""
+    if cfg.drives.bus.interface is Interface.VIRTUAL and cfg.emulator is None:
+        raise ConfigError(
+            f"{command}: the bus is python-can's in-process 'virtual' bus and this config has no emulator: section, "
+            "so no drive can answer on it. For real drives set drives.interface: socketcan and drives.channel: can0 "
+            "(or pass --interface socketcan --channel can0); to emulate the stages, add an emulator: section "
+            "(see the packaged config demo) or run `rmtc-hil emulate` on a vcan channel", key="drives.interface")
+
+

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import logging
 import socket
 import time
 from collections import deque
@@ -47,7 +48,10 @@ import can
 
 from rmtc_hil.config.drives import Interface
 from rmtc_hil.core.protocol.can_errors import BusCondition, BusState, ErrorFrame, decode_error_frame, next_bus_state
+from rmtc_hil.edge.linkinfo import bitrate_note, read_link
 from rmtc_hil.errors import BusError, ProtocolError
+
+log = logging.getLogger(__name__)
 
 SO_RCVBUFFORCE = 33  #: Linux <asm-generic/socket.h>; Python does not export it
 DEFAULT_RCVBUF_BYTES = 4 << 20
@@ -157,8 +161,8 @@ def open_bus(
     """A python-can bus (socketcan: with a raised receive buffer). BusError if it cannot open."""
     iface = _interface(interface)
     kwargs: dict[str, Any] = {"receive_own_messages": receive_own}
-    if bitrate is not None and iface is not Interface.SOCKETCAN:  # socketcan: set with `ip link`
-        kwargs["bitrate"] = bitrate
+    if bitrate is not None and iface is not Interface.SOCKETCAN:  # socketcan: the kernel's (edge/linkinfo.py)
+        kwargs["bitrate"] = bitrate  # virtual: accepted and ignored
     try:
         bus = can.Bus(interface=iface.value, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError) as exc:
@@ -215,6 +219,9 @@ class CanTransport:
     ) -> CanTransport:
         iface = _interface(interface)
         bus = open_bus(iface, channel, bitrate, receive_own=receive_own, rcvbuf_bytes=rcvbuf_bytes)
+        if iface is Interface.SOCKETCAN and bitrate is not None:
+            level, note = bitrate_note(read_link(channel), bitrate)  # socketcan's bitrate is the kernel's
+            log.log(level, note)
         return cls(
             bus,
             now_ns=now_ns,

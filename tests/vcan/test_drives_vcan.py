@@ -25,8 +25,8 @@ from test_drives_fakes import FakeCia402Node, FakeODrive
 
 from rmtc_hil.config.drives import AxisDriveConfig, DriveProtocol, DrivesConfig, Interface
 from rmtc_hil.config.emulator import ClockMode, load_emulator_config
+from rmtc_hil.config.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.core.protocol import cia402 as co
-from rmtc_hil.core.protocol.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.edge.drives.base import DriveState
 from rmtc_hil.edge.drives.cia402 import Cia402Drive, Cia402Master, Cia402Options
 from rmtc_hil.edge.drives.factory import DriveGroup, build_drive_group

@@ -8,8 +8,8 @@ Chain: counts_per_m = encoder_counts_per_rev · gear_ratio / lead_m_per_rev, whe
 motor revolutions per lead-screw revolution and lead_m_per_rev the travel per screw revolution;
 turns_per_m = gear_ratio / lead_m_per_rev (motor turns). torque_nm = torque_nm_per_v · u_v.
 
-The tables live in drivers/<family>/scaling.yaml; :func:`load_scaling` reads one (through
-rmtc_hil.config.loader, which names file, key and value on any error).
+The tables live in drivers/<family>/scaling.yaml; :func:`rmtc_hil.config.scaling.load_scaling` reads
+one (this module is pure: no file I/O).
 """
 
 from __future__ import annotations
@@ -17,16 +17,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 
-from rmtc_hil.config.loader import field_, load
+from rmtc_hil.config.loader import field_
 from rmtc_hil.errors import ValueRangeError
 
 I32_MIN, I32_MAX = -0x80000000, 0x7FFFFFFF
 I16_MAX = 0x7FFF
 
-#: the repository's drivers/ directory (per-drive data: EDS, DBC, scaling tables)
-DRIVERS_DIR = Path(__file__).resolve().parents[3] / "drivers"
 
 
 class DriveFamily(Enum):
@@ -160,12 +157,3 @@ class ScalingTable:
             return self.axes[name]
         except KeyError:
             raise ValueRangeError(f"no scaling for axis {name!r}; have {', '.join(sorted(self.axes))}") from None
-
-
-def load_scaling(path: str | Path) -> ScalingTable:
-    """Read and validate a scaling table (ConfigError naming file/key/value on bad input)."""
-    return load(ScalingTable, path)
-
-
-def default_scaling_path(family: DriveFamily) -> Path:
-    return DRIVERS_DIR / family.value / "scaling.yaml"

@@ -43,13 +43,14 @@ from typing import Any
 import can
 import canopen
 
+from rmtc_hil.config.resources import default_eds_path
 from rmtc_hil.core.protocol import cia402 as co
-from rmtc_hil.core.protocol.scaling import DRIVERS_DIR, AxisScaling
+from rmtc_hil.core.protocol.scaling import AxisScaling
 from rmtc_hil.edge.drives.base import DriveState, Feedback
 from rmtc_hil.edge.transport import CanTransport
 from rmtc_hil.errors import BusError, DriveError, DriveFault, ProtocolError, RmtcError, TimeoutError_
 
-DEFAULT_EDS = DRIVERS_DIR / "cia402" / "rmtc_cst_drive.eds"
+DEFAULT_EDS = default_eds_path()
 DEVICE_PROFILE_402 = 402
 _ENABLE_STEP_S = 0.005  #: enable/clear_fault: one SYNC + wait for the TPDO at most this long
 

@@ -95,8 +95,9 @@ class DriveGroup:
 
 
 def build_transport(cfg: DrivesConfig, *, now_ns: Callable[[], int] = time.monotonic_ns) -> CanTransport:
+    bus = cfg.bus
     return CanTransport.open(
-        cfg.interface, cfg.channel, cfg.bitrate, now_ns=now_ns, max_consecutive_tx_drops=cfg.max_consecutive_tx_drops
+        bus.interface, bus.channel, bus.bitrate, now_ns=now_ns, max_consecutive_tx_drops=cfg.max_consecutive_tx_drops
     )
 
 

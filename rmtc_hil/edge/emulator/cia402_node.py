@@ -51,12 +51,13 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from rmtc_hil.config.emulator import Cia402Options
+from rmtc_hil.config.resources import default_eds_path
 from rmtc_hil.core.protocol import cia402 as co
-from rmtc_hil.core.protocol.scaling import DRIVERS_DIR, AxisScaling
+from rmtc_hil.core.protocol.scaling import AxisScaling
 from rmtc_hil.edge.emulator.plant_bank import PlantBank
 from rmtc_hil.errors import ProtocolError
 
-DEFAULT_EDS = DRIVERS_DIR / "cia402" / "rmtc_cst_drive.eds"
+DEFAULT_EDS = default_eds_path()
 
 # CiA 301 §7.2.7.1 emergency error codes and error register (0x1001) bits used by the emulator
 EMCY_ERROR_RESET = 0x0000
