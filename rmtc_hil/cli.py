@@ -281,7 +281,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:  # argument types read files (CONFIG): a stop signal may arrive here too
+        args = parser.parse_args(argv)
+    except StopRequested as exc:
+        print(f"rmtc-hil: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("rmtc-hil: interrupted", file=sys.stderr)
+        return 130
     try:
         module = importlib.import_module(f"rmtc_hil.app.{args.module}")
         rc: int = module.run(args)

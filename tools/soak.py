@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         wall_s = time.perf_counter() - t0
         t_clock1 = clock.now_ns()
         summary = d.summary()
-        sup = d.sup
+        sup = d.supervisor
         emu_cycles = soak.emu_cycle - emu_cycle0
         plant_dt = emu.bank.time_s - plant_t0 - (emu.cycle - soak.emu_cycle) * emu.period_s
         states = [dr.state.value for dr in system.group.drives]

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from rmtc_hil import __version__
-from rmtc_hil.app.daemon import Daemon, Law
+from rmtc_hil.app.daemon import Daemon, Law, Peer
 from rmtc_hil.config.daemon import ReferenceTime
 from rmtc_hil.config.drives import BusOverride, Interface
 from rmtc_hil.config.system import GainDesign, SystemConfig
@@ -32,8 +32,9 @@ from rmtc_hil.core.moves import MovePlant, MoveQueue
 from rmtc_hil.core.plant import StageParams
 from rmtc_hil.core.safety import Supervisor
 from rmtc_hil.core.timing import DriveTiming
+from rmtc_hil.edge.ctl import CtlServer
 from rmtc_hil.edge.drives.factory import DriveGroup, build_drive_group
-from rmtc_hil.edge.loop import Clock, FixedRateLoop, LoopResult, SimClock, SimStamp
+from rmtc_hil.edge.loop import Clock, FixedRateLoop, LoopResult, LoopStats, SimClock, SimStamp
 from rmtc_hil.edge.rt import configure_from
 from rmtc_hil.edge.signals import stop_on_signals
 from rmtc_hil.edge.telemetry import EventLevel, NullSink, TelemetrySink, drive_event_path, standard_channels
@@ -248,13 +249,13 @@ def start_drives(
     return group, emulator
 
 
-def hand_over(emulator: Any) -> tuple[Callable[[int], None] | None, bool]:
-    """Move the in-process emulator from its start-up thread into the loop's thread: returns the
-    ``peer`` the cycle calls (after SYNC / commands) and whether its plant runs in lockstep."""
+def hand_over(emulator: Any) -> Peer | None:
+    """Move the in-process emulator from its start-up thread into the loop's thread: the :class:`Peer`
+    the cycle services (after SYNC), with its lockstep flag and its way of running blocking steps."""
     if emulator is None:
-        return None, False
+        return None
     emulator.stop_background()
-    return emulator.service, bool(emulator.lockstep)
+    return Peer(emulator.service, bool(emulator.lockstep), _serviced_by_thread(emulator))
 
 
 def _serviced_by_thread(emulator: Any) -> Callable[[Callable[[], object]], None]:
@@ -282,6 +283,7 @@ def build_system(
     realtime: bool = True,
     source: str = "run",
     clear_faults: bool = False,
+    ctl: CtlServer | None = None,
 ) -> System:
     """Wire the system; on any failure everything opened so far is closed (drives disabled)."""
     closers: list[Callable[[], None]] = []
@@ -316,8 +318,8 @@ def build_system(
             sink.set_metadata(recording_metadata(cfg, source, analysis))
         law = build_law(cfg)
         moves = build_moves(cfg)
-        sup = Supervisor(cfg.safety, cfg.loop.period_s)
-        loop = FixedRateLoop.from_config(lambda k, t: None, cfg.loop, clock)
+        supervisor = Supervisor(cfg.safety, cfg.loop.period_s)
+        stats = LoopStats(cfg.loop.stats_capacity)
         group, emulator = start_drives(cfg, closers, with_emulator=with_emulator, clear_faults=clear_faults)
         for d in group.drives:  # the operator cleared these: on the record, at cycle 0
             if getattr(d, "cleared_at_start", None):
@@ -327,27 +329,24 @@ def build_system(
                                    EventLevel.WARN)
         u_limits = (cfg.control.gains.u_max_v,) + ((cfg.control.fine.gains.u_max_v,) if cfg.control.fine else ())
         daemon = Daemon(
-            group, law, moves, sup, sink, loop.stats,
+            group, law, moves, supervisor, sink, stats,
             period_s=cfg.loop.period_s, u_limits_v=u_limits,
             fine_range_m=cfg.control.fine.range_m if cfg.control.fine else None,
-            peer=None, status_every=cfg.loop.status_every_cycles, command_queue=cfg.ctl.queue_size,
+            peer=hand_over(emulator),  # the emulator now runs in the loop's thread: no hand-off per cycle
+            ctl=ctl,
+            reference_from_cycles=cfg.loop.reference_time is ReferenceTime.CYCLES,  # lockstep, other process
+            status_every=cfg.loop.status_every_cycles, command_queue=cfg.ctl.queue_size,
             frame_wait_s=cfg.loop.frame_wait_s,
         )
-        loop.cycle = daemon.cycle
-        daemon.loop = loop  # this cycle's lateness/overruns for telemetry
-        daemon.peer, daemon.lockstep_time = hand_over(emulator)  # same thread: no hand-off per cycle
-        if emulator is not None:
-            daemon.blocking = _serviced_by_thread(emulator)
+        loop = FixedRateLoop.from_config(daemon.cycle, cfg.loop, clock, stats=stats)
         if isinstance(clock, SimClock):
             # One time base: start-up ran on real time; from here frames are stamped on the loop's
             # simulated clock (plus the real time spent inside the cycle, so bounded waits still end),
             # so heartbeat and frame-age checks compare like with like, however long the run.
             clock.t_ns = max(clock.t_ns, time.monotonic_ns())
             group.transport.now_ns = SimStamp(clock)
-        if cfg.loop.reference_time is ReferenceTime.CYCLES:  # a lockstep emulator in another process
-            daemon.lockstep_time = True
         # start from the measured position, enabled, holding
-        sup.enable()
+        supervisor.enable()
         daemon.script.extend(_script_targets(cfg))
         if cfg.script.loop:
             daemon.script_loop = tuple(daemon.script)

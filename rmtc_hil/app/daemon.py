@@ -7,17 +7,20 @@ cycle's encoder frames, never logs and never allocates beyond floats (telemetry 
 preallocated ring). Operator commands (ctl) arrive through :meth:`Daemon.submit` into a bounded
 queue drained at most one per cycle; status is a snapshot republished every ``status_every`` cycles.
 
-Cycle k (t = k·T on the loop's grid)::
+Cycle k (t = k·T on the loop's grid) reads as read → supervise → control → write::
 
-    group.begin_cycle(now)             CiA 402: SYNC (+ the master's heartbeat when due)
-    peer(now)                          in-process emulator (demo, bench, tests), same thread
-    transport.receive_until(...)       this cycle's encoder frames, bounded by frame_wait_s
-    supervise drives / bus / frames    Supervisor (pure): trips latch; HOLD cycles keep the last command
-    moves.update(t, y); ref(t), ref(t+T)
-    law.step(k, y1, y2, ref)           DualStageController or TrackingController
-    u_i = supervisor.command(i, u_i)   |u|, du/dt, fine ±R
-    drive_i.write(u_i, now)            RPDO1 / Set_Input_Torque
-    telemetry.log_cycle(k, now, row)   non-blocking copy
+    _read        group.begin_cycle (CiA 402: SYNC + the master's heartbeat when due); the in-process
+                 peer (emulator of demo, bench, tests; its time is recorded apart); this cycle's
+                 encoder frames, bounded by frame_wait_s; the drives' feedback
+    _supervise   the pure Supervisor sees the bus, the drives and the frames (trips latch; a HOLD
+                 cycle keeps the last command); a trip quick-stops and disables; operator commands
+                 and the script feed the move queue
+    _control     the reference at t (and at t + L, t − age for a delay-aware law), the law, then the
+                 supervisor's clamp (|u|, du/dt, fine ±R); the law's observers get what was clamped
+    _write       drive_i.write(u_i), telemetry (a non-blocking copy), the status snapshot
+
+The law is a :class:`StageLaw`: the single stage is wrapped (:class:`SingleStageLaw`) so that the
+cycle never asks which law it has.
 
 Exit paths: :meth:`shutdown` disables every drive (idempotent, never raises); the composition root
 calls it in ``finally`` and from signal handlers via a controlled stop.
@@ -29,11 +32,12 @@ import collections
 import contextlib
 import time
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from rmtc_hil.core.controllers import ReferenceSample, TrackingController
+from rmtc_hil.core.controllers import ControlOutput, ReferenceSample, TrackingController
 from rmtc_hil.core.dual import DualStageController
 from rmtc_hil.core.moves import MoveQueue
 from rmtc_hil.core.protocol.can_errors import BusState
@@ -49,7 +53,6 @@ from rmtc_hil.edge.telemetry import (
     EventLevel,
     TelemetrySink,
     drive_event_path,
-    standard_channels,
 )
 from rmtc_hil.errors import MoveRejected, RmtcError, SafetyTrip
 
@@ -58,12 +61,103 @@ NS = 1_000_000_000
 Law = DualStageController | TrackingController
 
 
-def _call(fn: Callable[[], object]) -> None:
+def run_inline(fn: Callable[[], object]) -> None:
+    """Run a blocking drive operation in the loop's thread (no in-process peer to keep serviced)."""
     fn()
 
 
+class StageLaw(Protocol):
+    """What the cycle needs of a control law, whatever its number of stages."""
+
+    @property
+    def reference_offsets_s(self) -> tuple[float, float]:
+        """(L, −age): the reference is also read at t + L and t − age (0, 0 for a delay-unaware law)."""
+        ...
+
+    def step(self, k: int, y1: float, y2: float, ref: ReferenceSample) -> StageCommand: ...
+
+    def record_sent(self, u: list[float]) -> None:
+        """The commands as the supervisor clamped them, the ones the drives got (observers, predictor)."""
+        ...
+
+    def reset(self, y1: float, y2: float) -> None: ...
+
+    def velocity_mps(self) -> float:
+        """The coarse stage's velocity estimate (a re-anchored move starts from it)."""
+        ...
+
+
+class StageCommand(NamedTuple):
+    """One step of a law: the commands it asks for and each stage's output (None: no such stage)."""
+
+    u1_v: float
+    u2_v: float
+    coarse: ControlOutput
+    fine: ControlOutput | None
+
+
+class SingleStageLaw:
+    """A :class:`TrackingController` seen as a :class:`StageLaw` (no fine stage: y2 = 0, u2 = 0)."""
+
+    def __init__(self, law: TrackingController) -> None:
+        self.law = law
+        self.reference_offsets_s = law.reference_offsets_s
+
+    def step(self, k: int, y1: float, y2: float, ref: ReferenceSample) -> StageCommand:
+        out = self.law.step(k, y1, ref)
+        return StageCommand(float(out.u_v), 0.0, out, None)
+
+    def record_sent(self, u: list[float]) -> None:
+        self.law.record_sent(u[0])
+
+    def reset(self, y1: float, y2: float) -> None:
+        self.law.reset(y1)
+
+    def velocity_mps(self) -> float:
+        return float(self.law.out.velocity_mps)
+
+
+class DualStageLaw:
+    """A :class:`DualStageController` seen as a :class:`StageLaw`."""
+
+    def __init__(self, law: DualStageController) -> None:
+        self.law = law
+        self.reference_offsets_s = law.reference_offsets_s
+
+    def step(self, k: int, y1: float, y2: float, ref: ReferenceSample) -> StageCommand:
+        out = self.law.step(k, y1, y2, ref)
+        return StageCommand(float(out.u1_v), float(out.u2_v), out.coarse, out.fine)
+
+    def record_sent(self, u: list[float]) -> None:
+        self.law.record_sent(u[0], u[1])
+
+    def reset(self, y1: float, y2: float) -> None:
+        self.law.reset(y1, y2)
+
+    def velocity_mps(self) -> float:
+        return float(self.law.coarse.out.velocity_mps)
+
+
+def stage_law(law: Law) -> StageLaw:
+    """The :class:`StageLaw` of a single- or dual-stage law (the one place that asks which it is)."""
+    return DualStageLaw(law) if isinstance(law, DualStageController) else SingleStageLaw(law)
+
+
+@dataclass(frozen=True)
+class Peer:
+    """An in-process emulator driven from the loop's own thread (demo, bench, tests).
+
+    ``service(now_ns)`` answers this cycle's SYNC/commands; ``lockstep`` says its plant advances one
+    period per SYNC (so the reference counts executed cycles); ``blocking`` runs a blocking drive
+    operation (enable, fault reset) while the emulator answers from a thread of its own."""
+
+    service: Callable[[int], None]
+    lockstep: bool = False
+    blocking: Callable[[Callable[[], object]], None] = run_inline
+
+
 class Daemon:
-    """See the module docstring."""
+    """See the module docstring. Built in one step by the composition root, every collaborator given."""
 
     def __init__(
         self,
@@ -77,30 +171,42 @@ class Daemon:
         period_s: float,
         u_limits_v: tuple[float, ...],
         fine_range_m: float | None = None,
-        peer: Callable[[int], None] | None = None,
+        peer: Peer | None = None,
+        ctl: CtlServer | None = None,
+        reference_from_cycles: bool = False,
         frame_wait_s: float = 0.5e-3,
         status_every: int = 50,
         command_queue: int = 16,
     ) -> None:
         self.group = group
-        self.law = law
+        self.law = stage_law(law)
         self.dual = isinstance(law, DualStageController)
         self.moves = moves
-        self.sup = supervisor
+        self.supervisor = supervisor
         self.sink = sink
         self.stats = stats
         self.period_s = period_s
         self.peer = peer
+        #: the local control socket (run), polled once per cycle
+        self.ctl = ctl
+        #: runs a blocking drive operation from the loop thread; with an in-process emulator, it is
+        #: serviced from its own thread meanwhile
+        self.blocking = peer.blocking if peer is not None else run_inline
+        #: reference time from executed cycles, not the wall-clock grid: with a lockstep emulator, whose
+        #: plant advances one period per SYNC even when the loop skipped deadlines (overruns)
+        self.lockstep_time = reference_from_cycles or (peer is not None and peer.lockstep)
         self.frame_wait_ns = round(frame_wait_s * NS)
         self.status_every = status_every
         self.drives = group.drives
         self.n_axes = len(self.drives)
         self.ref = ReferenceSample()
         #: (L, −age) of a delay-aware law (0, 0 otherwise): the reference is also read at t + L, t − age
-        self.reference_offsets_s: tuple[float, float] = law.reference_offsets_s
+        self.reference_offsets_s: tuple[float, float] = self.law.reference_offsets_s
         self.u = [0.0] * self.n_axes
         self.positions = [0.0] * self.n_axes
         self._seq = [d.read().sequence for d in self.drives]
+        self._rx_latest_ns = 0  #: this cycle's newest fresh encoder frame (latency: frame in → torque out)
+        self._out: StageCommand | None = None  #: this cycle's law output (None: the law did not step)
         #: commands from this process (scripts, signals, tests): the same requests ctl sends
         self.commands: collections.deque[CtlRequest] = collections.deque()
         self.script: collections.deque[float] = collections.deque()  #: moves fed to the queue as it drains
@@ -111,12 +217,8 @@ class Daemon:
         self.status: dict[str, Any] = {}
         self.k = 0
         self.cycles = 0
-        #: reference time from executed cycles, not the wall-clock grid: set with a lockstep emulator,
-        #: whose plant advances one period per SYNC even when the loop skipped deadlines (overruns)
-        self.lockstep_time = False
         #: end the run on a trip (demo, bench); the daemon (run) instead latches and waits for ctl
         self.stop_on_fault = False
-        self.stop_requested = False
         self.last_command_error: str | None = None  #: why the last in-process command was refused
         self.controlled_stop = False  #: end the run once the moves are done
         self.stop_requested = False  #: a controlled stop was asked for (signal): script cleared, motion stopped
@@ -124,24 +226,17 @@ class Daemon:
         self.max_following_error_m = 0.0
         self._shut = False
         self.on_stop: Callable[[str], None] | None = None
-        self.ctl: CtlServer | None = None  #: the local control socket (run), polled once per cycle
-        #: runs a blocking drive operation (enable, fault reset) from the loop thread; the composition
-        #: root wraps it so that an in-process emulator is serviced meanwhile
-        self.blocking: Callable[[Callable[[], object]], None] = _call
-        #: the loop running this daemon (set by the composition root): its pacer gives this cycle's
-        #: lateness and overrun count; LoopStats only has them after the cycle returns
-        self.loop: Any = None
         # telemetry row, preallocated; indices resolved once
-        self.channels: Channels = sink.channels if hasattr(sink, "channels") else standard_channels(self.dual)
+        self.channels: Channels = sink.channels
         self.row = np.zeros(len(self.channels), dtype=np.float64)
         ix = self.channels.index
-        self._i: dict[str, int] = {p: ix(p) for p in self.channels.paths}
+        self._col: dict[str, int] = {p: ix(p) for p in self.channels.paths}
         for i, stage in enumerate(("coarse", "fine")[: self.n_axes]):
-            self.row[self._i[f"{stage}/u_limit_pos_v"]] = u_limits_v[i]
-            self.row[self._i[f"{stage}/u_limit_neg_v"]] = -u_limits_v[i]
+            self.row[self._col[f"{stage}/u_limit_pos_v"]] = u_limits_v[i]
+            self.row[self._col[f"{stage}/u_limit_neg_v"]] = -u_limits_v[i]
         if self.dual and fine_range_m is not None:
-            self.row[self._i["fine/stroke_limit_pos_m"]] = fine_range_m
-            self.row[self._i["fine/stroke_limit_neg_m"]] = -fine_range_m
+            self.row[self._col["fine/stroke_limit_pos_m"]] = fine_range_m
+            self.row[self._col["fine/stroke_limit_neg_m"]] = -fine_range_m
         # drive state changes become events on events/drive/<name> (checked once per cycle)
         self._drive_paths = [drive_event_path(d.name) for d in self.drives]
         self._drive_states: list[DriveState | None] = [None] * self.n_axes
@@ -164,8 +259,8 @@ class Daemon:
         try:
             cmd = req.cmd
             if cmd is CtlCommand.MOVE:
-                if self.sup.mode is not Mode.ENABLED:
-                    req.fail(f"not enabled (mode {self.sup.mode.value}); enable first")
+                if self.supervisor.mode is not Mode.ENABLED:
+                    req.fail(f"not enabled (mode {self.supervisor.mode.value}); enable first")
                     return
                 assert req.position_m is not None
                 req.ok(move_id=self.moves.push(req.position_m))
@@ -173,18 +268,18 @@ class Daemon:
                 self.moves.stop(t_s)
                 req.ok()
             elif cmd is CtlCommand.ENABLE:
-                if self.sup.tripped:
-                    req.fail(f"fault latched ({self.sup.fault_text()}); clear it first")
+                if self.supervisor.tripped:
+                    req.fail(f"fault latched ({self.supervisor.fault_text()}); clear it first")
                     return
                 if any(d.state is not DriveState.ENABLED for d in self.drives):
                     # drives disabled by a trip or a disable: walk them to enabled again. This blocks
                     # the loop for the enable sequence; no stage is under control meanwhile.
                     self.blocking(self.group.enable)
-                self.sup.enable()
-                req.ok(mode=self.sup.mode.value)
+                self.supervisor.enable()
+                req.ok(mode=self.supervisor.mode.value)
             elif cmd is CtlCommand.DISABLE:
-                self.sup.disable()
-                req.ok(mode=self.sup.mode.value)
+                self.supervisor.disable()
+                req.ok(mode=self.supervisor.mode.value)
             elif cmd is CtlCommand.CLEAR:
                 faulted = [d for d in self.drives if d.state is DriveState.FAULT]
                 if faulted:
@@ -194,8 +289,8 @@ class Daemon:
                             d.clear_fault()
 
                     self.blocking(reset_faults)
-                cleared = self.sup.clear()
-                req.ok(cleared=cleared, mode=self.sup.mode.value)
+                cleared = self.supervisor.clear()
+                req.ok(cleared=cleared, mode=self.supervisor.mode.value)
             else:
                 req.fail(f"{cmd.value}: not handled by the loop")
         except RmtcError as exc:
@@ -214,26 +309,42 @@ class Daemon:
     # ------------------------------------------------------------------ the cycle
 
     def cycle(self, k: int, now_ns: int) -> None:
+        """One control period: read → supervise → control → write (see the module docstring)."""
         if self.lockstep_time:
             k = self.cycles  # the plant advanced one period per executed cycle, whatever the wall clock did
         self.cycles += 1
         self.k = k
-        group = self.group
-        sup = self.sup
-        drives = self.drives
         t_s = k * self.period_s
+        self._read(now_ns)
+        self._supervise(k, now_ns, t_s)
+        self._control(k, t_s)
+        self._write(k, now_ns)
+
+    def _read(self, now_ns: int) -> None:
+        """SYNC, the in-process peer, this cycle's frames (bounded wait)."""
+        group = self.group
         group.begin_cycle(now_ns)
-        if self.peer is not None:
-            self.peer(now_ns)
-        seq = self._seq
-        group.transport.receive_until(now_ns + self.frame_wait_ns, group.all_fresh(seq))
+        peer = self.peer
+        if peer is not None:
+            t0 = time.monotonic_ns()
+            peer.service(now_ns)
+            self.stats.record_peer(time.monotonic_ns() - t0)
+        group.transport.receive_until(now_ns + self.frame_wait_ns, group.all_fresh(self._seq))
+
+    def _supervise(self, k: int, now_ns: int, t_s: float) -> None:
+        """Everything that may stop or redirect motion, in this order: the supervisor sees the bus,
+        then the drives (heartbeats, faults), then each drive's feedback (fresh, stale, lost); a trip
+        quick-stops and disables the drives; a recovery re-anchors the law and the move at the
+        measured position; then one in-process command, one ctl request and the script's moves."""
+        sup = self.supervisor
+        group = self.group
         sup.begin_cycle(k, now_ns)
-        tr = group.transport
-        bus_state = tr.bus_state
+        bus_state = group.transport.bus_state
         sup.observe_bus(bus_state is BusState.BUS_OFF, bus_state is BusState.ERROR_PASSIVE)
         group.supervise(now_ns)
         rx_latest = 0
-        for i, d in enumerate(drives):
+        seq = self._seq
+        for i, d in enumerate(self.drives):
             sup.observe_drive(i, d.state is DriveState.FAULT, d.fault_reason)
             fb = d.read()
             status = sup.observe_feedback(i, fb.sequence, fb.rx_time_ns, fb.position_m)
@@ -242,9 +353,7 @@ class Daemon:
                 self.positions[i] = fb.position_m
                 if fb.rx_time_ns > rx_latest:
                     rx_latest = fb.rx_time_ns
-        y1 = self.positions[0]
-        y2 = self.positions[1] if self.dual else 0.0
-        y_end = y1 + y2
+        self._rx_latest_ns = rx_latest
         if sup.take_disable():
             if sup.mode is Mode.FAULT:
                 self.faults += 1
@@ -253,61 +362,76 @@ class Daemon:
                     self.on_stop(f"fault: {sup.fault_text()}")
             group.disable()
         if sup.take_reanchor():
-            self._reanchor(y1, y2, t_s)
+            self._reanchor(t_s)
         self._drain_command(t_s)
         if self.ctl is not None:
             req = self.ctl.poll()
             if req is not None:
                 self._handle_ctl(req, t_s)
+        self._feed_script(k, now_ns, t_s)
+
+    def _feed_script(self, k: int, now_ns: int, t_s: float) -> None:
         script = self.script
         if self.script_loop and self.script_loop_until_s is not None and t_s >= self.script_loop_until_s:
             self.script_loop = ()
             script.clear()
         if not script and self.script_loop:
             script.extend(self.script_loop)
-        while script and len(self.moves.pending) < 2 and sup.mode is Mode.ENABLED:
+        while script and len(self.moves.pending) < 2 and self.supervisor.mode is Mode.ENABLED:
             try:
                 self.moves.push(script.popleft())
             except MoveRejected as exc:
                 self.sink.log_event(k, now_ns, EVENTS_FAULTS, f"scripted move refused: {exc}", EventLevel.WARN)
-        law = self.law
-        ref = self.ref
-        out_c = out_f = None
-        if sup.step_controller:
-            self.moves.update(t_s, y_end)
-            yd, vd, ad = self.moves.reference(t_s)
-            yn, vn, _ = self.moves.reference(t_s + self.period_s)
-            ref.set(yd, vd, ad, yn, vn)
-            lead, obs = self.reference_offsets_s
-            if lead or obs:  # a delay-aware law: the reference where its command acts and where it measured
-                yl, vl, _ = self.moves.reference(t_s + lead)
-                yln, vln, _ = self.moves.reference(t_s + lead + self.period_s)
-                yo, vo, _ = self.moves.reference(max(t_s + obs, 0.0))
-                ref.set_shifted(yl, vl, yln, vln, yo, vo)
-            # the measurement is the position at the sample instant (t − age on a drive's own encoder
-            # clock): compare it with the reference there, not at t
-            sup.check_following(ref.y_obs, y_end)
-            fe = abs(ref.y_obs - y_end)
-            if fe > self.max_following_error_m and sup.mode is Mode.ENABLED:
-                self.max_following_error_m = fe
-            if isinstance(law, DualStageController):
-                o = law.step(k, y1, y2, ref)
-                out_c, out_f = o.coarse, o.fine
-                self.u[0] = sup.command(0, float(o.u1_v))
-                self.u[1] = sup.command(1, float(o.u2_v))
-                law.record_sent(self.u[0], self.u[1])  # observers/predictor: what the drives really got
-            else:
-                out_c = law.step(k, y1, ref)
-                self.u[0] = sup.command(0, float(out_c.u_v))
-                law.record_sent(self.u[0])
-        else:
+
+    def _control(self, k: int, t_s: float) -> None:
+        """The reference, the law, the supervisor's clamp; the law's observers get the clamped command."""
+        sup = self.supervisor
+        u = self.u
+        if not sup.step_controller:
+            self._out = None
             for i in range(self.n_axes):
-                self.u[i] = sup.command(i, 0.0)
-        for i, d in enumerate(drives):
+                u[i] = sup.command(i, 0.0)
+            return
+        y_end = self._endpoint()
+        self._set_reference(t_s, y_end)
+        # the measurement is the position at the sample instant (t − age on a drive's own encoder
+        # clock): compare it with the reference there, not at t
+        ref = self.ref
+        sup.check_following(ref.y_obs, y_end)
+        fe = abs(ref.y_obs - y_end)
+        if fe > self.max_following_error_m and sup.mode is Mode.ENABLED:
+            self.max_following_error_m = fe
+        pos = self.positions
+        out = self.law.step(k, pos[0], pos[1] if self.dual else 0.0, ref)
+        self._out = out
+        u[0] = sup.command(0, out.u1_v)
+        if self.dual:
+            u[1] = sup.command(1, out.u2_v)
+        self.law.record_sent(u)  # observers/predictor: what the drives really got
+
+    def _set_reference(self, t_s: float, y_end: float) -> None:
+        moves = self.moves
+        moves.update(t_s, y_end)
+        yd, vd, ad = moves.reference(t_s)
+        yn, vn, _ = moves.reference(t_s + self.period_s)
+        self.ref.set(yd, vd, ad, yn, vn)
+        lead, obs = self.reference_offsets_s
+        if lead or obs:  # a delay-aware law: the reference where its command acts and where it measured
+            yl, vl, _ = moves.reference(t_s + lead)
+            yln, vln, _ = moves.reference(t_s + lead + self.period_s)
+            yo, vo, _ = moves.reference(max(t_s + obs, 0.0))
+            self.ref.set_shifted(yl, vl, yln, vln, yo, vo)
+
+    def _write(self, k: int, now_ns: int) -> None:
+        """The commands to the drives, then telemetry and the status snapshot."""
+        for i, d in enumerate(self.drives):
             d.write(self.u[i], now_ns)
-        if rx_latest:
-            self.stats.record_latency(time.monotonic_ns() - rx_latest)
-        self._log(k, now_ns, y1, y2, out_c, out_f)
+        if self._rx_latest_ns:
+            self.stats.record_latency(time.monotonic_ns() - self._rx_latest_ns)
+        out = self._out
+        y1 = self.positions[0]
+        y2 = self.positions[1] if self.dual else 0.0
+        self._log(k, now_ns, y1, y2, out.coarse if out is not None else None, out.fine if out is not None else None)
         if k % self.status_every == 0:
             self._publish(k)
             if self.ctl is not None:
@@ -317,28 +441,30 @@ class Daemon:
             if self.on_stop is not None:
                 self.on_stop("controlled stop complete")
 
-    def _reanchor(self, y1: float, y2: float, t_s: float) -> None:
-        law = self.law
-        if isinstance(law, DualStageController):
-            law.reset(y1, y2)
-        else:
-            law.reset(y1)
-        out = law.coarse.out if isinstance(law, DualStageController) else law.out
-        self.moves.reanchor(y1 + y2, t_s, velocity_mps=float(out.velocity_mps))
+    def _endpoint(self) -> float:
+        return self.positions[0] + self.positions[1] if self.dual else self.positions[0]
 
-    def _log(self, k: int, now_ns: int, y1: float, y2: float, oc: Any, of: Any) -> None:
-        r, i = self.row, self._i
+    def _reanchor(self, t_s: float) -> None:
+        """After a recovery: the law and the move start again from the measured position."""
+        pos = self.positions
+        self.law.reset(pos[0], pos[1] if self.dual else 0.0)
+        self.moves.reanchor(self._endpoint(), t_s, velocity_mps=self.law.velocity_mps())
+
+    def _log(self, k: int, now_ns: int, y1: float, y2: float, coarse: ControlOutput | None,
+             fine: ControlOutput | None) -> None:
+        """This cycle's telemetry row (a copy into the sink's ring), then the supervisor's and drives' events."""
+        r, i = self.row, self._col
         ref_y = self.ref.y_obs  # the reference at the measurement's sample instant (= y_d(t) without age)
         r[i["coarse/position_m"]] = y1
         r[i["coarse/reference_m"]] = ref_y
         r[i["coarse/error_m"]] = ref_y - y1
         r[i["coarse/u_v"]] = self.u[0]
-        if oc is not None:
-            r[i["coarse/velocity_mps"]] = oc.velocity_mps
-            r[i["coarse/u_feedback_v"]] = oc.u_feedback_v
-            r[i["coarse/psi_hat_v"]] = oc.psi_hat_v
-            r[i["coarse/u_ff_v"]] = oc.u_ff_v
-            r[i["coarse/u_nmc_v"]] = oc.u_nmc_v
+        if coarse is not None:
+            r[i["coarse/velocity_mps"]] = coarse.velocity_mps
+            r[i["coarse/u_feedback_v"]] = coarse.u_feedback_v
+            r[i["coarse/psi_hat_v"]] = coarse.psi_hat_v
+            r[i["coarse/u_ff_v"]] = coarse.u_ff_v
+            r[i["coarse/u_nmc_v"]] = coarse.u_nmc_v
         y_end = y1 + y2
         if self.dual:
             r[i["fine/position_m"]] = y2
@@ -346,28 +472,23 @@ class Daemon:
             r[i["fine/error_m"]] = ref_y - y_end
             r[i["fine/u_v"]] = self.u[1]
             r[i["fine/stroke_m"]] = y2
-            if of is not None:
-                r[i["fine/velocity_mps"]] = of.velocity_mps
-                r[i["fine/u_feedback_v"]] = of.u_feedback_v
-                r[i["fine/psi_hat_v"]] = of.psi_hat_v
-                r[i["fine/u_ff_v"]] = of.u_ff_v
-                r[i["fine/u_nmc_v"]] = of.u_nmc_v
+            if fine is not None:
+                r[i["fine/velocity_mps"]] = fine.velocity_mps
+                r[i["fine/u_feedback_v"]] = fine.u_feedback_v
+                r[i["fine/psi_hat_v"]] = fine.psi_hat_v
+                r[i["fine/u_ff_v"]] = fine.u_ff_v
+                r[i["fine/u_nmc_v"]] = fine.u_nmc_v
         r[i["endpoint/position_m"]] = y_end
         r[i["endpoint/reference_m"]] = ref_y
         r[i["endpoint/error_m"]] = ref_y - y_end
         st = self.stats
-        pacer = getattr(self.loop, "pacer", None)
-        if pacer is not None:  # this cycle's wake-up
-            r[i["loop/lateness_s"]] = pacer.late_ns * 1e-9
-            r[i["loop/overruns"]] = pacer.overruns
-        else:
-            r[i["loop/lateness_s"]] = st.last_late_ns * 1e-9
-            r[i["loop/overruns"]] = st.overruns
+        r[i["loop/lateness_s"]] = st.current_late_ns * 1e-9  # this cycle's wake-up
+        r[i["loop/overruns"]] = st.current_overruns
         r[i["loop/compute_s"]] = st.last_compute_ns * 1e-9  # the previous cycle's (this one is not over)
         if st.latencies:
             r[i["loop/latency_s"]] = st.latency_ns[(st.latencies - 1) % st.capacity] * 1e-9
         self.sink.log_cycle(k, now_ns, r)
-        events = self.sup.events
+        events = self.supervisor.events
         while events:
             ev = events.popleft()
             level = EventLevel.ERROR if ev.kind == "trip" else EventLevel.INFO
@@ -390,8 +511,8 @@ class Daemon:
         """Status snapshot for ctl (a new dict swapped in; readers never see a half-written one)."""
         self.status = {
             "cycle": k,
-            "mode": self.sup.mode.value,
-            "fault": self.sup.fault_text(),
+            "mode": self.supervisor.mode.value,
+            "fault": self.supervisor.fault_text(),
             "positions_m": list(self.positions),
             "endpoint_m": sum(self.positions[:2]) if self.dual else self.positions[0],
             "target_m": self.moves.target_m,
@@ -437,7 +558,7 @@ class Daemon:
         if self.peer is not None:  # an in-process emulator only sees the disable when serviced
             for _ in range(3):
                 with contextlib.suppress(Exception):
-                    self.peer(time.monotonic_ns())
+                    self.peer.service(time.monotonic_ns())
         with contextlib.suppress(Exception):  # the recording ends with the drives' final states
             self._log_drive_states(self.k, time.monotonic_ns())
 
@@ -445,8 +566,8 @@ class Daemon:
         return {
             "moves_completed": self.moves.completed,
             "moves_settled": self.moves.settled,
-            "faults": self.faults + (1 if self.sup.mode is Mode.FAULT and self.faults == 0 else 0),
-            "fault": self.sup.fault_text() if self.sup.fault is not None else None,
+            "faults": self.faults + (1 if self.supervisor.mode is Mode.FAULT and self.faults == 0 else 0),
+            "fault": self.supervisor.fault_text() if self.supervisor.fault is not None else None,
             "max_following_error_m": self.max_following_error_m,
             #: faults the drives were in at start-up, cleared because the operator said so (--clear-faults)
             "faults_cleared_at_start": {d.name: d.cleared_at_start for d in self.drives
@@ -454,4 +575,4 @@ class Daemon:
         }
 
 
-__all__ = ["Daemon", "SafetyTrip"]
+__all__ = ["Daemon", "DualStageLaw", "Peer", "SafetyTrip", "SingleStageLaw", "StageLaw", "run_inline", "stage_law"]

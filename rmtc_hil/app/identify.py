@@ -534,8 +534,8 @@ def bus_session(cfg: Any) -> Any:
     closers: list[Callable[[], None]] = []
     try:
         group, emulator = start_drives(cfg, closers)
-        peer, lockstep = hand_over(emulator)
-        yield group, peer, lockstep
+        peer = hand_over(emulator)
+        yield group, (peer.service if peer is not None else None), (peer is not None and peer.lockstep)
     finally:
         for closer in reversed(closers):
             with contextlib.suppress(Exception):

@@ -27,14 +27,13 @@ def run(args: argparse.Namespace) -> int:
     server = CtlServer(cfg.ctl.resolved_socket_path(), queue_size=cfg.ctl.queue_size, ready=False).start()
     try:
         system = build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="run",
-                              clear_faults=args.clear_faults)
+                              clear_faults=args.clear_faults, ctl=server)
     except BaseException:
         server.close()
         raise
     with system:
         server.status_extra = system.loop.stats.summary
         system._closers.append(server.close)
-        system.daemon.ctl = server
         server.ready = True
         info(f"rmtc-hil run: {cfg.drives.protocol.value} on {cfg.drives.bus.interface.value}:{cfg.drives.bus.channel}, "
              f"{len(cfg.drives.axes)} axes, control socket {server.path}")

@@ -247,6 +247,9 @@ class LoopStats:
         self.late_ns = np.zeros(self.capacity, dtype=np.int64)
         self.compute_ns = np.zeros(self.capacity, dtype=np.int64)
         self.latency_ns = np.zeros(self.capacity, dtype=np.int64)
+        #: time the cycle spent servicing an in-process peer (the emulator of demo/bench/tests): not the
+        #: daemon's own work, so ``summary`` reports it apart and ``daemon_compute`` = compute − peer
+        self.peer_ns = np.zeros(self.capacity, dtype=np.int64)
         self.cycles = 0  #: cycles run (entries written to the lateness/compute rings)
         self.latencies = 0  #: latency entries written
         self.overruns = 0  #: skipped deadlines
@@ -255,6 +258,20 @@ class LoopStats:
         self.max_compute_ns = 0
         self.last_late_ns = 0
         self.last_compute_ns = 0
+        #: this cycle's wake-up lateness and the run's overruns so far, set by the loop before it calls
+        #: the cycle body (``last_*`` are the previous cycle's: this one is not over)
+        self.current_late_ns = 0
+        self.current_overruns = 0
+
+    def begin_cycle(self, late_ns: int, overruns: int) -> None:
+        """Called by the loop right before the cycle body; clears this cycle's peer time."""
+        self.current_late_ns = late_ns
+        self.current_overruns = overruns
+        self.peer_ns[self.cycles % self.capacity] = 0
+
+    def record_peer(self, peer_ns: int) -> None:
+        """Time this cycle's body spent in an in-process peer (called by the cycle body)."""
+        self.peer_ns[self.cycles % self.capacity] += peer_ns
 
     def record(self, late_ns: int, compute_ns: int, skipped: int) -> None:
         i = self.cycles % self.capacity
@@ -296,6 +313,10 @@ class LoopStats:
         }
         out.update(summarize_ns(self._recent(self.late_ns, cycles), "lateness"))
         out.update(summarize_ns(self._recent(self.compute_ns, cycles), "compute"))
+        peer = self._recent(self.peer_ns, cycles)
+        if peer.any():  # an in-process peer ran inside the cycle: the daemon's own share, and the peer's
+            out.update(summarize_ns(self._recent(self.compute_ns, cycles) - peer, "daemon_compute"))
+            out.update(summarize_ns(peer, "peer"))
         out.update(summarize_ns(self._recent(self.latency_ns, latencies), "latency"))
         if cycles:
             out["lateness_max_s"] = self.max_late_ns * 1e-9
@@ -348,13 +369,15 @@ class FixedRateLoop:
 
     @classmethod
     def from_config(
-        cls, cycle: Callable[[int, int], None], cfg: LoopConfig, clock: Clock | None = None
+        cls, cycle: Callable[[int, int], None], cfg: LoopConfig, clock: Clock | None = None,
+        stats: LoopStats | None = None,
     ) -> FixedRateLoop:
-        """Build with the config's period, pacing and ring size (``clock`` overrides, e.g. a SimClock)."""
+        """Build with the config's period, pacing and ring size (``clock`` overrides, e.g. a SimClock;
+        ``stats`` shares the rings with the cycle body, which records latency and peer time in them)."""
         period_ns = round(cfg.period_s * NS_PER_S)
         if clock is None:
             clock = MonotonicClock(cfg.pacing, round(cfg.spin_margin_s * NS_PER_S))
-        return cls(cycle, period_ns, clock, stats=LoopStats(cfg.stats_capacity))
+        return cls(cycle, period_ns, clock, stats=stats if stats is not None else LoopStats(cfg.stats_capacity))
 
     def stop(self, reason: str = "stop requested") -> None:
         """Ask the loop to return after the current cycle (safe from signal handlers and other threads)."""
@@ -383,6 +406,7 @@ class FixedRateLoop:
             skipped = pacer.skipped
             if skipped:
                 events.append(LoopEvent(k, "overrun", skipped))
+            stats.begin_cycle(pacer.late_ns, pacer.overruns)
             cycle(k, t_wake)
             stats.record(pacer.late_ns, now_ns() - t_wake, skipped)
             n += 1
