@@ -7,7 +7,7 @@ Example (YAML)::
       channel: vcan0              # unset: --channel, else python-can's own config
       bitrate: 1000000            # unset: --bitrate, else 1 Mbit/s
       protocol: cia402            # or odrive
-      scaling_file: null          # default drivers/<protocol>/scaling.yaml
+      scaling_file: null          # default drivers/<protocol>/scaling.yaml; relative: to this file's folder
       axes:
         - {name: coarse, node_id: 1}
         - {name: fine, node_id: 2, max_torque_nm: 1.0, software_limits_m: [-0.001, 0.001]}
@@ -21,10 +21,16 @@ which win over python-can's own configuration (the ``CAN_INTERFACE``, ``CAN_CHAN
 :meth:`DrivesConfig.with_bus` applies that order once, at start-up; :attr:`DrivesConfig.bus` is the
 result. A bus that none of them names is an error, never a silent
 in-process bus.
+
+A relative ``scaling_file`` or ``eds_file`` names a file beside the config it is written in (not the
+current directory): :meth:`DrivesConfig.with_base_dir` resolves them when the config is loaded
+(:func:`rmtc_hil.config.system.load_system`), and :meth:`DrivesConfig.check_files` reads them there, so a
+missing or bad file is an error naming the config file and the key before any bus is opened.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -34,7 +40,7 @@ from typing import Any
 
 from rmtc_hil.config.loader import field_
 from rmtc_hil.config.scaling import default_scaling_path, load_scaling
-from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily
+from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily, ScalingTable
 from rmtc_hil.errors import ConfigError
 
 
@@ -233,6 +239,45 @@ class DrivesConfig:
         _ = out.bus  # the error, if the bus is still unnamed, comes here at start-up
         return out
 
+    def with_base_dir(self, base_dir: Path) -> DrivesConfig:
+        """This section with a relative ``scaling_file`` / ``eds_file`` made ``base_dir / path`` (the
+        folder of the config file they are written in); absolute paths and null are kept."""
+        return dataclasses.replace(self, scaling_file=rebase(self.scaling_file, base_dir),
+                                   eds_file=rebase(self.eds_file, base_dir))
+
+    def check_files(self, file: str | None = None) -> None:
+        """Read what the section names before anything is opened: the scaling table (for the axes
+        without an inline scaling: the table loads, is for this protocol, has the axis, and
+        ``max_torque_nm`` is within it) and, for CiA 402, that ``eds_file`` is a regular file. A
+        ConfigError names the config ``file`` and the key (``drives.scaling_file``, ``drives.axes[i].…``)."""
+        table: ScalingTable | None = None
+        for i, axis in enumerate(self.axes):
+            s = axis.scaling
+            if s is None:
+                if table is None:
+                    path = self.scaling_path()
+                    try:
+                        table = load_scaling(path)
+                    except ConfigError as exc:
+                        raise ConfigError(str(exc), file=file, key="drives.scaling_file") from None
+                    if table.family is not self.protocol.family:
+                        raise ConfigError(f"{path} is a {table.family.value} scaling table, the drives are "
+                                          f"{self.protocol.value}", file=file, key="drives.scaling_file")
+                name = axis.scaling_axis or axis.name
+                if name not in table.axes:
+                    raise ConfigError(f"no axis {name!r} in the scaling table {self.scaling_path()}; it has "
+                                      f"{', '.join(sorted(table.axes))}", file=file,
+                                      key=f"drives.axes[{i}].{'scaling_axis' if axis.scaling_axis else 'name'}")
+                s = table.axes[name]
+            if axis.max_torque_nm is not None and axis.max_torque_nm > s.max_torque_nm:
+                raise ConfigError(f"got {axis.max_torque_nm}, expected at most the scaling's {s.max_torque_nm} N·m",
+                                  file=file, key=f"drives.axes[{i}].max_torque_nm")
+        if self.protocol is DriveProtocol.CIA402 and self.eds_file is not None:
+            p = Path(self.eds_file)
+            if not p.is_file():
+                what = "file not found" if not p.exists() else "not a regular file"
+                raise ConfigError(f"{p}: {what}", file=file, key="drives.eds_file")
+
     def scaling_path(self) -> Path:
         return Path(self.scaling_file) if self.scaling_file else default_scaling_path(self.protocol.family)
 
@@ -250,3 +295,15 @@ class DrivesConfig:
                 )
             s = dataclasses.replace(s, max_torque_nm=axis.max_torque_nm)
         return s
+
+
+def rebase(path: str | None, base_dir: Path) -> str | None:
+    """``path`` under ``base_dir`` when it is relative (``~`` expanded first); None and "" (the
+    default file) are kept."""
+    if not path:
+        return path
+    p = Path(path)
+    with contextlib.suppress(RuntimeError):  # ~user that does not exist: left as written
+        p = p.expanduser()
+    return str(p if p.is_absolute() else base_dir / p)
+

@@ -25,6 +25,7 @@ REALTIME the monotonic time since the emulator started.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -277,10 +278,17 @@ class EmulatorConfig:
 
 
 def load_emulator_config(path: str | Path) -> tuple[EmulatorConfig, tuple[AxisScaling, ...]]:
-    """Load an emulator config and resolve every stage's scaling (ConfigError names file and key)."""
+    """Load an emulator config and resolve every stage's scaling (ConfigError names file and key).
+    A relative ``scaling_table`` or ``cia402.eds`` names a file beside the config (not in the
+    current directory)."""
+    from rmtc_hil.config.drives import rebase
+
     cfg = load(EmulatorConfig, path)
+    base = Path(path).resolve().parent
+    cfg = dataclasses.replace(cfg, scaling_table=rebase(cfg.scaling_table, base),
+                              cia402=dataclasses.replace(cfg.cia402, eds=rebase(cfg.cia402.eds, base)))
     try:
-        scaling = cfg.resolve_scaling(Path(path).resolve().parent)
+        scaling = cfg.resolve_scaling(base)
     except ConfigError as exc:
         if exc.file is None:
             raise ConfigError(str(exc), file=str(path)) from None

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rmtc_hil.config.daemon import CtlConfig, LoopConfig, RtConfig, SafetyConfig
-from rmtc_hil.config.drives import BusOverride, DrivesConfig, Interface
+from rmtc_hil.config.drives import BusOverride, DrivesConfig, Interface, rebase
 from rmtc_hil.config.emulator import EmulatorConfig, family_timing
 from rmtc_hil.config.loader import field_, load
 from rmtc_hil.config.resources import packaged_config
@@ -159,13 +159,25 @@ class SystemConfig:
 
 def load_system(path: str | Path, bus: BusOverride | None = None) -> SystemConfig:
     """Read and validate a daemon config file (errors name the file and the key), and settle its bus:
-    ``bus`` (the command line) over ``drives.interface/channel/bitrate`` over python-can's own config."""
+    ``bus`` (the command line) over ``drives.interface/channel/bitrate`` over python-can's own config.
+
+    Relative paths of input files in it (``drives.scaling_file``, ``drives.eds_file``, and in an
+    ``emulator:`` section ``scaling_table`` and ``cia402.eds``) are resolved against the folder of
+    the file, not the current directory, and the drives' scaling table and EDS are read here."""
     cfg = load(SystemConfig, path)
+    base = Path(path).resolve().parent
     try:
         drives = cfg.drives.with_bus(bus)
     except ConfigError as exc:
         raise ConfigError(str(exc), file=str(path)) from None
-    return dataclasses.replace(cfg, drives=drives)
+    cfg = dataclasses.replace(cfg, drives=drives.with_base_dir(base))
+    if cfg.emulator is not None:
+        emu = cfg.emulator
+        cfg = dataclasses.replace(cfg, emulator=dataclasses.replace(
+            emu, scaling_table=rebase(emu.scaling_table, base),
+            cia402=dataclasses.replace(emu.cia402, eds=rebase(emu.cia402.eds, base))))
+    cfg.drives.check_files(str(path))
+    return cfg
 
 
 def refuse_virtual_without_emulator(cfg: SystemConfig, command: str) -> None:
