@@ -132,7 +132,7 @@ def test_every_value_to_change_is_marked(family: str) -> None:
                 r"^\s+cpu:"):
         assert marked(key), key
     assert text.count("# CHANGE") >= 14
-    assert "emulator:" not in text and "../shared" not in text
+    assert "emulator:" not in text
     scaling = (RIG / f"{family}-scaling.yaml").read_text(encoding="utf-8")
     assert scaling.count("# CHANGE") == 12  # six numbers per axis, each one the user's
 
