@@ -16,9 +16,9 @@ from rmtc_hil.config.daemon import Pacing, RangeAction, ReferenceTime
 from rmtc_hil.config.drives import DriveProtocol, Interface
 from rmtc_hil.config.emulator import EmulatorConfig, family_timing
 from rmtc_hil.config.loader import build
+from rmtc_hil.config.resources import DRIVERS_DIR
 from rmtc_hil.config.system import SystemConfig, load_system
 from rmtc_hil.core.dual import DualStageController
-from rmtc_hil.core.protocol.scaling import DRIVERS_DIR
 from rmtc_hil.core.safety import Supervisor
 from rmtc_hil.core.timing import TimingPreset
 from rmtc_hil.edge.drives.cia402 import DEFAULT_EDS, Cia402Drive
