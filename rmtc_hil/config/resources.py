@@ -86,6 +86,8 @@ def list_configs() -> list[PackagedConfig]:
     """Every packaged config, sorted by name."""
     out = []
     for path in sorted(CONFIGS_DIR.rglob("*.yaml")):
+        if path.name == "scaling.yaml" or path.name.endswith("-scaling.yaml"):
+            continue  # a scaling table kept beside a rig template (its drives.scaling_file), not a config
         name = path.relative_to(CONFIGS_DIR).with_suffix("").as_posix()
         out.append(PackagedConfig(name, path, _summary(path)))
     return out
