@@ -7,6 +7,7 @@ Example (YAML)::
       channel: vcan0              # unset: --channel, else python-can's own config
       bitrate: 1000000            # unset: --bitrate, else 1 Mbit/s
       protocol: cia402            # or odrive
+      odrive_firmware: "0.6"      # odrive only: "0.5" (ODrive v3.x boards, fw 0.5.6) or "0.6" (Pro/S1/Micro)
       scaling_file: null          # default drivers/<protocol>/scaling.yaml
       axes:
         - {name: coarse, node_id: 1}
@@ -34,6 +35,7 @@ from typing import Any
 
 from rmtc_hil.config.loader import field_
 from rmtc_hil.config.scaling import default_scaling_path, load_scaling
+from rmtc_hil.core.protocol.odrive import OdriveFirmware
 from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily
 from rmtc_hil.errors import ConfigError
 
@@ -166,6 +168,8 @@ class DrivesConfig:
     enable_timeout_s: float = field_(1.0, gt=0, le=600.0, doc="enable() default")
     max_consecutive_tx_drops: int = field_(10, ge=1, doc="TX drops in a row before BusError")
     sync_counter: bool = field_(False, doc="SYNC with a counter byte (CiA 301 0x1019); default empty SYNC")
+    odrive_firmware: OdriveFirmware = field_(OdriveFirmware.V0_6,  # noqa: RUF009
+                                             doc='odrive: the axes\' firmware, "0.5" (v3.x boards) or "0.6"')
 
     def _validate(self) -> None:
         if self.channel is not None:

@@ -32,6 +32,7 @@ from pathlib import Path
 from rmtc_hil.config.loader import field_, load
 from rmtc_hil.config.scaling import default_scaling_path, load_scaling
 from rmtc_hil.core.plant import StageParams
+from rmtc_hil.core.protocol.odrive import OdriveFirmware, firmware_spec
 from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily, ScalingTable
 from rmtc_hil.core.timing import DriveTiming, TimingPreset, resolve
 from rmtc_hil.errors import ConfigError
@@ -184,11 +185,24 @@ class Cia402Options:
 
 @dataclass(frozen=True)
 class OdriveOptions:
+    """The emulated ODrive axes. ``firmware``: which CAN Simple they speak ("0.5": ODrive v3.x boards,
+    firmware 0.5.6; "0.6": Pro / S1 / Micro), see :mod:`rmtc_hil.core.protocol.odrive`."""
+
     heartbeat_period_s: float = field_(0.1, gt=0)
     encoder_period_s: float = field_(0.001, gt=0)  #: REALTIME only; LOCKSTEP sends once per cycle
     watchdog_timeout_s: float = field_(0.0, ge=0)  #: 0 = watchdog disabled
     cycle: OdriveCycle = OdriveCycle.ALL_AXES
-    axis_error_on_fault: int = field_(0x00000020, ge=1, le=0xFFFFFFFF)  #: DRIVE_FAULT default (DRV_FAULT)
+    #: DRIVE_FAULT default: null = the firmware's gate-driver fault (0.6.x DRV_FAULT 0x20; 0.5.x
+    #: MOTOR_FAILED 0x40 with motor.error DRV_FAULT)
+    axis_error_on_fault: int | None = field_(None, ge=1, le=0xFFFFFFFF)
+    firmware: OdriveFirmware = OdriveFirmware.V0_6
+
+    @property
+    def fault_axis_error(self) -> int:
+        """The Axis_Error bits a DRIVE_FAULT without error_code raises."""
+        if self.axis_error_on_fault is not None:
+            return self.axis_error_on_fault
+        return firmware_spec(self.firmware).drive_fault_error
 
 
 @dataclass(frozen=True)

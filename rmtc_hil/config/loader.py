@@ -153,6 +153,10 @@ def _convert(tp: Any, value: Any, key: str, file: str | None) -> Any:
         for member in tp:
             if value == member.value or (isinstance(value, str) and value == member.name.lower()):
                 return member
+            # a version written unquoted (odrive_firmware: 0.5) reaches us as a YAML number
+            if isinstance(member.value, str) and isinstance(value, int | float) and not isinstance(value, bool) \
+                    and str(value) == member.value:
+                return member
         raise ConfigError(f"got {_short(value)}, expected {_describe(tp)}", file=file, key=key)
     if origin is tuple:
         args = get_args(tp)

@@ -145,6 +145,13 @@ class SystemConfig:
             raise ValueError(
                 f"emulator: period_s {self.emulator.period_s} differs from loop.period_s {self.loop.period_s}"
             )
+        emu = self.emulator
+        if (emu is not None and emu.family is DriveFamily.ODRIVE and self.drives.protocol.family is DriveFamily.ODRIVE
+                and emu.odrive.firmware is not self.drives.odrive_firmware):
+            raise ValueError(
+                f"emulator: odrive.firmware {emu.odrive.firmware.value!r} differs from drives.odrive_firmware "
+                f"{self.drives.odrive_firmware.value!r} (the daemon would misread the emulated axes' heartbeats)"
+            )
         # a scripted move outside the limits is an error here, not a move silently dropped at run time
         lo, hi = self.safety.coarse.min_position_m, self.safety.coarse.max_position_m
         for i, x in enumerate(self.script.moves_m):

@@ -131,6 +131,7 @@ def build_drives(cfg: DrivesConfig, transport: CanTransport) -> DriveGroup:
                 heartbeat_timeout_s=cfg.heartbeat_timeout_s,
                 configure_timeout_s=cfg.configure_timeout_s,
                 cycle_period_s=cfg.cycle_period_s,
+                firmware=cfg.odrive_firmware,
             )
             drives.append(ODriveDrive(a.name, a.node_id, transport, cfg.axis_scaling(a), oopts))
     return DriveGroup(cfg, transport, tuple(drives), master)

@@ -1,12 +1,23 @@
-"""An ODrive axis over CAN Simple (firmware 0.6.x) in torque control. Implements ``base.Drive``.
+"""An ODrive axis over CAN Simple (firmware 0.6.x, or 0.5.x on ODrive v3.x boards) in torque control.
+Implements ``base.Drive``.
+
+Firmware (``ODriveOptions.firmware``, from ``drives.odrive_firmware``): the codec's table of that version
+(:mod:`rmtc_hil.core.protocol.odrive`) decodes the heartbeat (0.6.x: procedure_result; 0.5.x: the
+motor / encoder / controller error flags), names the Axis_Error bits in fault reasons (0.6.x
+``ODrive.Error``, e.g. WATCHDOG_TIMER_EXPIRED = 0x01000000; 0.5.x ``ODrive.Axis.Error``, the same name at
+0x00000800) and encodes Clear_Errors (0.6.x: 1 byte, Identify 0; 0.5.x: no data). A 0.5.x heartbeat with
+an error flag set counts as an axis error, as a non-zero Axis_Error does. Every fault reason names the
+firmware (``coarse (ODrive node 4, firmware 0.5.x): ...``).
 
 configure(): Clear_Errors, Set_Controller_Mode(TORQUE_CONTROL, PASSTHROUGH), then wait for a
 heartbeat (proves the axis is there) with axis_error == 0. Everything else (watchdog timeout,
 heartbeat/encoder message rates, torque constant, current limits) is axis configuration that CAN
 Simple cannot write: on 0.6 firmware it needs the CAN endpoint-access protocol (RxSdo/TxSdo,
-0x04/0x05, with the firmware's endpoint JSON) or odrivetool. We require it set beforehand:
-``axis.config.enable_watchdog`` with a timeout of a few cycles, ``can.encoder_msg_rate_ms = 1`` (the
-1 kHz feedback), ``can.heartbeat_msg_rate_ms`` = the configured heartbeat period.
+0x04/0x05, with the firmware's endpoint JSON) or odrivetool; on 0.5 firmware odrivetool (USB). We require
+it set beforehand: ``axis.config.enable_watchdog`` with a timeout of a few cycles,
+``can.encoder_msg_rate_ms = 1`` (0.5.x: ``axis.config.can.encoder_rate_ms``; the 1 kHz feedback),
+``can.heartbeat_msg_rate_ms`` (0.5.x: ``heartbeat_rate_ms``) = the configured heartbeat period. On 0.5.x a
+Clear_Errors clears the errors of both axes of the board (``odrv.clear_errors()`` in the firmware).
 
 enable(): Set_Axis_State(CLOSED_LOOP_CONTROL); until the heartbeat shows CLOSED_LOOP_CONTROL we
 send Set_Input_Torque(0) every few ms (feeds the ODrive watchdog) and stop on a non-zero
@@ -28,7 +39,7 @@ from dataclasses import dataclass
 import can
 
 from rmtc_hil.core.protocol import odrive as od
-from rmtc_hil.core.protocol.odrive import odrive_error_text
+from rmtc_hil.core.protocol.odrive import OdriveFirmware, odrive_error_text
 from rmtc_hil.core.protocol.scaling import AxisScaling
 from rmtc_hil.edge.drives.base import DriveState, Feedback
 from rmtc_hil.edge.transport import CanTransport
@@ -37,12 +48,21 @@ from rmtc_hil.errors import DriveError, DriveFault, RmtcError, TimeoutError_
 _STEP_S = 0.005  #: enable/clear_fault: feed the watchdog and re-check this often
 
 
-
 @dataclass(frozen=True)
 class ODriveOptions:
     heartbeat_timeout_s: float = 0.2
     configure_timeout_s: float = 2.0
     cycle_period_s: float = 0.001
+    firmware: OdriveFirmware = OdriveFirmware.V0_6
+
+
+def _healthy(hb: od.AnyHeartbeat) -> bool:
+    """No Axis_Error bit and (0.5.x) no error flag."""
+    if hb.axis_error:
+        return False
+    if isinstance(hb, od.Heartbeat05):
+        return not (hb.motor_error_flag or hb.encoder_error_flag or hb.controller_error_flag)
+    return True
 
 
 class ODriveDrive:
@@ -64,12 +84,16 @@ class ODriveDrive:
         self.scaling = scaling
         self.options = options or ODriveOptions()
         self.now_ns = now_ns or transport.now_ns
+        self.firmware = od.firmware_spec(self.options.firmware).firmware
+        fw = self.firmware
         aid = od.arbitration_id
         self.heartbeat_id = aid(node_id, od.CommandId.HEARTBEAT)
         self.encoder_id = aid(node_id, od.CommandId.GET_ENCODER_ESTIMATES)
-        self.torques_id = aid(node_id, od.CommandId.GET_TORQUES)
-        self.error_id = aid(node_id, od.CommandId.GET_ERROR)
         self.input_torque_id = aid(node_id, od.CommandId.SET_INPUT_TORQUE)
+        #: the other frames the axis sends (Get_* answers, or cyclic if the axis is set up so)
+        reports = ((od.CommandId.GET_TORQUES, od.CommandId.GET_ERROR) if fw is OdriveFirmware.V0_6 else
+                   (od.CommandId.GET_MOTOR_ERROR, od.CommandId.GET_ENCODER_ERROR, od.CommandId.GET_CONTROLLER_ERROR))
+        self._report_ids: tuple[int, ...] = tuple(aid(node_id, c) for c in reports)
         self._m_per_turn = 1.0 / scaling.turns_per_m
         self._nm_per_v = scaling.torque_nm_per_v
         self._max_nm = scaling.max_torque_nm
@@ -77,11 +101,15 @@ class ODriveDrive:
         self._state = DriveState.UNCONFIGURED
         self._fault_reason: str | None = None
         self.cleared_at_start: str | None = None
-        self.heartbeat: od.Heartbeat | None = None
+        self.heartbeat: od.AnyHeartbeat | None = None
         self.last_heartbeat_ns: int | None = None
         self.heartbeat_seq = 0
         self.torques: od.Torques | None = None
         self.error: od.Error | None = None
+        #: 0.5.x: the last Get_Motor_Error / Get_Encoder_Error / Get_Controller_Error answers
+        self.motor_error: od.MotorErrorReport | None = None
+        self.encoder_error: od.EncoderErrorReport | None = None
+        self.controller_error: od.ControllerErrorReport | None = None
         self._position_m = 0.0
         self._velocity_mps = 0.0
         self._rx_ns = 0
@@ -110,12 +138,15 @@ class ODriveDrive:
         return self.heartbeat.axis_state if self.heartbeat is not None else None
 
     def arbitration_ids(self) -> tuple[int, ...]:
-        return (self.heartbeat_id, self.encoder_id, self.torques_id, self.error_id)
+        return (self.heartbeat_id, self.encoder_id, *self._report_ids)
+
+    def _error_text(self, bits: int) -> str:
+        return odrive_error_text(bits, self.firmware)
 
     def _latch_fault(self, reason: str) -> None:
         if self._state is not DriveState.FAULT:
             self._state = DriveState.FAULT
-            self._fault_reason = f"{self.name} (ODrive node {self.node_id}): {reason}"
+            self._fault_reason = f"{self.name} (ODrive node {self.node_id}, firmware {self.firmware.label}): {reason}"
 
     # --- frames ----------------------------------------------------------------------------------
     def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
@@ -126,27 +157,32 @@ class ODriveDrive:
             self._rx_ns = timestamp_ns
             self._seq += 1
             return
-        _, msg = od.decode(arbitration_id, data)
-        if isinstance(msg, od.Heartbeat):
+        _, msg = od.decode(arbitration_id, data, firmware=self.firmware)
+        if isinstance(msg, od.Heartbeat | od.Heartbeat05):
             self.heartbeat = msg
             self.last_heartbeat_ns = timestamp_ns
             self.heartbeat_seq += 1
             if self._state is DriveState.UNCONFIGURED or self._state is DriveState.FAULT:
                 return
-            if msg.axis_error:
-                self._latch_fault(f"axis error {odrive_error_text(msg.axis_error)} in {msg.axis_state.name}")
+            if not _healthy(msg):
+                self._latch_fault(f"axis error {self._error_text(msg.axis_error)} in {msg.axis_state.name} "
+                                  f"({msg.detail})")
             elif self._state is DriveState.ENABLED and msg.axis_state is not od.AxisState.CLOSED_LOOP_CONTROL:
-                self._latch_fault(
-                    f"axis left CLOSED_LOOP_CONTROL: {msg.axis_state.name} (procedure_result {msg.procedure_result})"
-                )
+                self._latch_fault(f"axis left CLOSED_LOOP_CONTROL: {msg.axis_state.name} ({msg.detail})")
         elif isinstance(msg, od.Torques):
             self.torques = msg
         elif isinstance(msg, od.Error):
             self.error = msg
+        elif isinstance(msg, od.MotorErrorReport):
+            self.motor_error = msg
+        elif isinstance(msg, od.EncoderErrorReport):
+            self.encoder_error = msg
+        elif isinstance(msg, od.ControllerErrorReport):
+            self.controller_error = msg
 
     # --- start-up ----------------------------------------------------------------------------------
     def _send(self, msg: od.OdriveMessage) -> bool:
-        arb, data = od.encode(self.node_id, msg)
+        arb, data = od.encode(self.node_id, msg, firmware=self.firmware)
         return self.transport.send(arb, data)
 
     def _wait_heartbeat(self, deadline_ns: int) -> bool:
@@ -162,21 +198,21 @@ class ODriveDrive:
         if not self._wait_heartbeat(deadline):
             raise TimeoutError_(f"{self.name}: ODrive node {self.node_id} not ready within {timeout} s (no heartbeat)")
         hb0 = self.heartbeat
-        if hb0 is not None and hb0.axis_error:
-            what = f"axis error {odrive_error_text(hb0.axis_error)}, state {hb0.axis_state.name}"
+        if hb0 is not None and not _healthy(hb0):
+            what = f"axis error {self._error_text(hb0.axis_error)}, state {hb0.axis_state.name}, {hb0.detail}"
             if not clear_faults:
-                raise DriveFault(f"{self.name}: ODrive node {self.node_id} reports {what} at start-up; not cleared: "
-                                 "find the cause, then start with --clear-faults")
+                raise DriveFault(f"{self.name}: ODrive node {self.node_id} (firmware {self.firmware.label}) reports "
+                                 f"{what} at start-up; not cleared: find the cause, then start with --clear-faults")
             self.cleared_at_start = what
             self._send(od.ClearErrors())
         self._send(od.SetControllerMode(od.ControlMode.TORQUE_CONTROL, od.InputMode.PASSTHROUGH))
         while True:
             if not self._wait_heartbeat(deadline):
                 hb = self.heartbeat
-                got = "no heartbeat" if hb is None else f"axis_error {odrive_error_text(hb.axis_error)}"
+                got = "no heartbeat" if hb is None else f"axis_error {self._error_text(hb.axis_error)}, {hb.detail}"
                 raise TimeoutError_(f"{self.name}: ODrive node {self.node_id} not ready within {timeout} s ({got})")
             hb = self.heartbeat
-            if hb is not None and hb.axis_error == 0:
+            if hb is not None and _healthy(hb):
                 break
         self._state = DriveState.CONFIGURED
         self._fault_reason = None
@@ -201,18 +237,18 @@ class ODriveDrive:
         while True:
             hb = self.heartbeat
             if hb is not None and self.heartbeat_seq != seq0:
-                if hb.axis_error:
+                if not _healthy(hb):
                     raise DriveFault(
-                        f"{self.name}: ODrive node {self.node_id} refused CLOSED_LOOP_CONTROL: axis error "
-                        f"{odrive_error_text(hb.axis_error)}, state {hb.axis_state.name}, "
-                        f"procedure_result {hb.procedure_result}"
+                        f"{self.name}: ODrive node {self.node_id} (firmware {self.firmware.label}) refused "
+                        f"CLOSED_LOOP_CONTROL: axis error {self._error_text(hb.axis_error)}, state "
+                        f"{hb.axis_state.name}, {hb.detail}"
                     )
                 if hb.axis_state is od.AxisState.CLOSED_LOOP_CONTROL:
                     break
             now = self.now_ns()
             if now >= deadline:
                 state = hb.axis_state.name if hb is not None else "unknown (no heartbeat)"
-                extra = f", procedure_result {hb.procedure_result}" if hb is not None else ""
+                extra = f", {hb.detail}" if hb is not None else ""
                 raise TimeoutError_(
                     f"{self.name}: ODrive node {self.node_id} not CLOSED_LOOP_CONTROL within {timeout_s} s: "
                     f"stuck in {state}{extra}"
@@ -300,7 +336,8 @@ class ODriveDrive:
             self._latch_fault("estop requested by the master")
 
     def clear_fault(self, timeout_s: float = 1.0) -> None:
-        """Clear_Errors, then a heartbeat with axis_error == 0 -> DISABLED; TimeoutError_ otherwise."""
+        """Clear_Errors (the firmware's frame: 0.6.x 1 byte, 0.5.x none), then a healthy heartbeat
+        (axis_error == 0, 0.5.x: no error flag) -> DISABLED; TimeoutError_ otherwise."""
         if self._state is not DriveState.FAULT:
             return
         self._send(od.ClearErrors())
@@ -308,12 +345,13 @@ class ODriveDrive:
         while True:
             if not self._wait_heartbeat(deadline):
                 hb = self.heartbeat
-                got = "no heartbeat" if hb is None else f"axis_error {odrive_error_text(hb.axis_error)}"
+                got = "no heartbeat" if hb is None else f"axis_error {self._error_text(hb.axis_error)}, {hb.detail}"
                 raise TimeoutError_(
-                    f"{self.name}: ODrive node {self.node_id} fault not cleared in {timeout_s} s ({got})"
+                    f"{self.name}: ODrive node {self.node_id} (firmware {self.firmware.label}) fault not cleared "
+                    f"in {timeout_s} s ({got})"
                 )
             hb = self.heartbeat
-            if hb is not None and hb.axis_error == 0:
+            if hb is not None and _healthy(hb):
                 break
         self._state = DriveState.DISABLED
         self._fault_reason = None

@@ -11,6 +11,7 @@ Public API::
 """
 
 from rmtc_hil.config.emulator import ClockMode, EmulatorConfig, FaultKind, FaultSpec, load_emulator_config
+from rmtc_hil.core.protocol.odrive import AxisError05, OdriveError
 from rmtc_hil.edge.emulator.cia402_node import (
     EMCY_DEVICE_HARDWARE,
     EMCY_HEARTBEAT_ERROR,
@@ -20,7 +21,7 @@ from rmtc_hil.edge.emulator.cia402_node import (
 )
 from rmtc_hil.edge.emulator.emulator import Emulator, open_bus
 from rmtc_hil.edge.emulator.faults import FaultInjector
-from rmtc_hil.edge.emulator.odrive_axis import EmulatedOdriveAxis, OdriveError
+from rmtc_hil.edge.emulator.odrive_axis import EmulatedOdriveAxis
 from rmtc_hil.edge.emulator.plant_bank import PlantBank
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "EMCY_HEARTBEAT_ERROR",
     "ERR_REG_COMMUNICATION",
     "ERR_REG_GENERIC",
+    "AxisError05",
     "ClockMode",
     "EmulatedCia402Drive",
     "EmulatedOdriveAxis",

@@ -23,6 +23,9 @@ simulator. ``ideal`` is the old zero-delay lockstep.
   the encoders are sampled at their instants (at the SYNC for ``cia402-sync``) and TPDO1 is sent.
   With ``ideal`` the master's u_k, computed from y(t_k), acts over [t_k, t_k+1]; with
   ``cia402-sync`` it acts from the next SYNC, over [t_k+1, t_k+2], through a 0.2 ms lag.
+- **ODrive firmware** (``config.odrive.firmware``): every axis speaks CAN Simple of firmware 0.6.x
+  (default) or 0.5.x (ODrive v3.x boards): heartbeat layout, error bits (watchdog, estop, drive fault),
+  Clear_Errors, Get_* answers per :mod:`rmtc_hil.core.protocol.odrive`; the cycle below is the same.
 - **LOCKSTEP, ODrive**: a command cycle closes per :class:`~rmtc_hil.config.emulator.OdriveCycle`
   (default: every axis has received its Set_Input_Torque); then the torques enter the pipelines,
   the plants integrate one period, and each axis that sampled its encoder in it sends
@@ -344,7 +347,7 @@ class Emulator:
                 code = EMCY_DEVICE_HARDWARE if s.error_code is None else s.error_code & 0xFFFF
                 self.cia402[ev.stage].fault(code, s.error_register)
             else:
-                bits = self.config.odrive.axis_error_on_fault if s.error_code is None else s.error_code
+                bits = self.config.odrive.fault_axis_error if s.error_code is None else s.error_code
                 self.odrive[ev.stage].fault(bits)
 
     def _latch(self) -> None:
