@@ -17,7 +17,7 @@ from rmtc_hil.edge.drives.base import Drive, DriveState
 from rmtc_hil.edge.drives.factory import build_drive_group
 from rmtc_hil.edge.drives.odrive import ODriveDrive, ODriveOptions, odrive_error_text
 from rmtc_hil.edge.transport import CanTransport
-from rmtc_hil.errors import DriveError, DriveFault, TimeoutError_
+from rmtc_hil.errors import DriveError, DriveFault, TimeoutError_, ValueRangeError
 
 SCALING = load_scaling(default_scaling_path(DriveFamily.ODRIVE)).axis("coarse")
 
@@ -58,8 +58,16 @@ def test_is_a_drive(rig: Rig) -> None:
     assert d.arbitration_ids() == (0x81, 0x89, 0x9C, 0x83)
 
 
+def _settle(rig: Rig) -> None:
+    """Let the fake axis send a heartbeat with its new state and drop the older ones (they raced the
+    test's change: configure() would start from a healthy one and then wait for another)."""
+    time.sleep(3 * rig.axis.heartbeat_s)
+    rig.transport.poll(10_000)
+
+
 def test_an_axis_error_at_start_up_is_refused_unless_cleared(rig: Rig) -> None:
     rig.axis.axis_error = 0x40  # left over from an earlier session
+    _settle(rig)
     with pytest.raises(DriveFault, match=r"reports axis error 0x00000040 \(MISSING_INPUT\).* at start-up; not cleared"):
         rig.drive.configure()
     assert not any(isinstance(c, od.ClearErrors) for c in rig.axis.commands)
@@ -68,6 +76,7 @@ def test_an_axis_error_at_start_up_is_refused_unless_cleared(rig: Rig) -> None:
 
 def test_configure_and_enable(rig: Rig) -> None:
     rig.axis.axis_error = 0x40  # left over: the operator said to clear it
+    _settle(rig)
     rig.drive.configure(clear_faults=True)
     assert rig.drive.cleared_at_start is not None and "MISSING_INPUT" in rig.drive.cleared_at_start
     kinds = [type(c) for c in rig.axis.commands]
@@ -132,7 +141,9 @@ def test_watchdog_expiry_when_the_master_stops_writing(rig: Rig) -> None:
     rig.drive.enable(1.0)
     # no write() for > watchdog (0.1 s): the axis disarms itself, we see it in the heartbeat
     _wait(lambda: rig.drive.state is DriveState.FAULT, rig, timeout=3.0)
-    assert "WATCHDOG_TIMER_EXPIRED" in (rig.drive.fault_reason or "")
+    # named with the 0.6.x bits (ODrive.Error), the default firmware
+    assert rig.drive.fault_reason == ("coarse (ODrive node 4, firmware 0.6.x): axis error 0x01000000 "
+                                      "(WATCHDOG_TIMER_EXPIRED) in IDLE (procedure_result 0)")
     rig.drive.clear_fault(1.0)
     assert rig.drive.state is DriveState.DISABLED
     rig.drive.enable(1.0)
@@ -199,6 +210,66 @@ def test_error_text() -> None:
     assert odrive_error_text(0x01000000) == "0x01000000 (WATCHDOG_TIMER_EXPIRED)"
     assert "unknown 0x80" in odrive_error_text(0x80)
     assert odrive_error_text(0) == "0x00000000 (none)"
+    # firmware 0.5.x (ODrive.Axis.Error): the watchdog is 0x800, and 0x01000000 means nothing there
+    assert odrive_error_text(0x800, od.OdriveFirmware.V0_5) == "0x00000800 (WATCHDOG_TIMER_EXPIRED)"
+    assert odrive_error_text(0x01000000, od.OdriveFirmware.V0_5) == "0x01000000 (unknown 0x1000000)"
+
+
+def test_the_driver_refuses_a_firmware_that_is_not_an_odrive_firmware(virtual_channel: str) -> None:
+    t = CanTransport.open("virtual", virtual_channel)
+    try:
+        with pytest.raises(ValueRangeError, match=r"ODrive firmware '0\.5' is not one of '0\.5', '0\.6'"):
+            ODriveDrive("coarse", 4, t, SCALING, ODriveOptions(firmware="0.5"))  # type: ignore[arg-type]
+    finally:
+        t.close()
+
+
+def test_05_driver_decodes_05_frames_and_sends_its_clear_errors(virtual_channel: str) -> None:
+    """A raw 0.5.x axis on the bus: a fault seen only as a heartbeat error flag latches too, Clear_Errors
+    has no data, and the 0.5.x error reports are kept."""
+    t = CanTransport.open("virtual", virtual_channel)
+    axis = can.Bus(interface="virtual", channel=virtual_channel)
+    v05 = od.OdriveFirmware.V0_5
+    drive = ODriveDrive("fine", 2, t, SCALING, ODriveOptions(configure_timeout_s=1.0, firmware=v05))
+    try:
+        assert drive.arbitration_ids() == (0x41, 0x49, 0x43, 0x44, 0x5D)
+
+        def beat(hb: od.Heartbeat05) -> None:
+            axis.send(can.Message(arbitration_id=0x41, data=od.encode_payload(hb, firmware=v05), is_extended_id=False))
+
+        def answer_configure() -> None:  # the axis answers every command with a heartbeat
+            while (m := axis.recv(timeout=0.5)) is not None:
+                beat(od.Heartbeat05(0, od.AxisState.IDLE))
+                if m.arbitration_id == 0x4B:
+                    return
+
+        import threading
+
+        th = threading.Thread(target=answer_configure)
+        th.start()
+        beat(od.Heartbeat05(0, od.AxisState.IDLE))
+        drive.configure()
+        th.join()
+        assert drive.state is DriveState.CONFIGURED and drive.heartbeat == od.Heartbeat05(0, od.AxisState.IDLE)
+        drive._state = DriveState.ENABLED  # as enable() would leave it (tested against the emulator)
+        beat(od.Heartbeat05(0, od.AxisState.CLOSED_LOOP_CONTROL, False, False, True))  # controller flag only
+        axis.send(can.Message(arbitration_id=0x5D, data=bytes.fromhex("0100000000000000"), is_extended_id=False))
+        deadline = time.monotonic() + 2
+        while drive.controller_error is None and time.monotonic() < deadline:
+            t.poll()
+        assert drive.state is DriveState.FAULT and drive.controller_error == od.ControllerErrorReport(1)
+        assert drive.fault_reason == ("fine (ODrive node 2, firmware 0.5.x): axis error 0x00000000 (none) in "
+                                      "CLOSED_LOOP_CONTROL (error flags motor 0, encoder 0, controller 1)")
+        while axis.recv(timeout=0) is not None:
+            pass
+        th = threading.Thread(target=lambda: (axis.recv(timeout=1.0) and beat(od.Heartbeat05(0, od.AxisState.IDLE))))
+        th.start()
+        drive.clear_fault(1.0)
+        th.join()
+        assert drive.state is DriveState.DISABLED
+    finally:
+        axis.shutdown()
+        t.close()
 
 
 def test_factory_builds_an_odrive_group(virtual_channel: str) -> None:

@@ -211,3 +211,61 @@ def test_round_trip(node: int, pos: float, vel: float, torque: float) -> None:
     for msg in (o.EncoderEstimates(pos, vel), o.SetInputTorque(torque), o.Torques(torque, pos)):
         arb, data = o.encode(node, msg)
         assert o.decode(arb, data) == (node, msg)
+
+
+# ---- firmware 0.5.x (ODrive v3.x boards): the same functions with firmware=V0_5 ----------------
+# Golden frames from the 0.5.6 firmware (odriverobotics/ODrive fw-v0.5.6, can_simple.cpp send_heartbeat:
+# error u32, state u8, then motor / encoder / controller flag bytes, trajectory_done << 7 in byte 7) and
+# its DBC (drivers/odrive/odrive-cansimple-0.5.6.dbc; tests/test_odrive_05.py checks every layout with
+# cantools against it).
+
+V05 = o.OdriveFirmware.V0_5
+
+GOLDEN_05: list[tuple[int, o.OdriveMessage, int, bytes]] = [
+    (0, o.Heartbeat05(0, o.AxisState.IDLE), 0x001, bytes.fromhex("0000000001000080")),
+    (1, o.Heartbeat05(0x800, o.AxisState.IDLE), 0x021, bytes.fromhex("0008000001000080")),  # watchdog
+    (0, o.Heartbeat05(0x40, o.AxisState.IDLE, True, False, False, True), 0x001, bytes.fromhex("4000000001010080")),
+    (0, o.Heartbeat05(0x300, o.AxisState.CLOSED_LOOP_CONTROL, False, True, True, False), 0x001,
+     bytes.fromhex("0003000008000101")),
+    (0, o.ClearErrors(), 0x018, b""),
+    (0, o.MotorErrorReport(0x8), 0x003, bytes.fromhex("0800000000000000")),  # DRV_FAULT
+    (1, o.EncoderErrorReport(0x4), 0x024, bytes.fromhex("0400000000000000")),  # NO_RESPONSE
+    (0, o.ControllerErrorReport(0x1), 0x01D, bytes.fromhex("0100000000000000")),  # OVERSPEED
+    (0, o.SetInputTorque(1.0), 0x00E, bytes.fromhex("0000803f")),
+    (0, o.SetAxisState(o.AxisState.CLOSED_LOOP_CONTROL), 0x007, bytes.fromhex("08000000")),
+    (0, o.EncoderEstimates(1.0, -2.5), 0x009, bytes.fromhex("0000803f000020c0")),
+    (0, o.Estop(), 0x002, b""),
+]
+
+
+@pytest.mark.parametrize(("node", "msg", "arb", "data"), GOLDEN_05)
+def test_golden_05(node: int, msg: o.OdriveMessage, arb: int, data: bytes) -> None:
+    assert o.encode(node, msg, firmware=V05) == (arb, data)
+    assert o.decode(arb, data, firmware=V05) == (node, msg)
+    assert len(data) == o.MESSAGES_05[o.split_arbitration_id(arb, firmware=V05)[1]].dlc
+
+
+def test_the_default_is_0_6() -> None:
+    hb06 = o.Heartbeat(0, o.AxisState.IDLE, 0, True)
+    assert o.encode(0, hb06) == o.encode(0, hb06, firmware=o.OdriveFirmware.V0_6) == (0x001, bytes.fromhex(
+        "0000000001000100"))
+    assert o.FIRMWARE[o.OdriveFirmware.V0_6].messages is o.MESSAGES
+    assert o.odrive_error_text(0x01000000) == "0x01000000 (WATCHDOG_TIMER_EXPIRED)"
+
+
+@settings(max_examples=1000, deadline=None)
+@given(
+    arb=st.integers(min_value=-5, max_value=0x900),
+    data=st.binary(min_size=0, max_size=12),
+    remote=st.booleans(),
+    dlc=st.none() | st.integers(min_value=-2, max_value=16),
+)
+def test_fuzz_decode_05(arb: int, data: bytes, remote: bool, dlc: int | None) -> None:
+    try:
+        node, msg = o.decode(arb, data, is_remote=remote, dlc=dlc, firmware=V05)
+    except ProtocolError:
+        return
+    assert 0 <= node <= 63
+    assert isinstance(msg, o.OdriveMessage)  # type: ignore[arg-type,misc]
+    if not remote and not isinstance(msg, o.RemoteRequest):
+        assert o.decode(*o.encode(node, msg, firmware=V05), firmware=V05) == (node, msg)
