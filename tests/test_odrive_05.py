@@ -652,3 +652,32 @@ def test_daemon_config_refuses_an_emulator_of_another_firmware(tmp_path: Path) -
     cfg = load_system(path)
     assert isinstance(cfg, SystemConfig) and cfg.drives.odrive_firmware is V05
     assert cfg.emulator is not None and cfg.emulator.odrive.firmware is V05
+
+
+def test_emulated_06_axis_decoded_with_the_vendor_0_6_10_dbc(virtual_channel: str, db06: Any) -> None:
+    """The default (0.6.x) emulator, read with ODrive's 0.6.10 DBC: the same story in 0.6.x terms."""
+    rig = Rig(make_config(family="odrive", stages=[stage("coarse", 0)], odrive={"watchdog_timeout_s": 0.05}),
+              virtual_channel)
+    try:
+        boot = _vendor_decode(db06, rig.service(0))
+        assert boot[0] == ("Axis0_Heartbeat", {"Axis_Error": "NONE", "Axis_State": "IDLE",
+                                               "Procedure_Result": "SUCCESS", "Trajectory_Done_Flag": 1})
+        _send_vendor(rig, db06, "Axis0_Set_Controller_Mode", {"Control_Mode": "TORQUE_CONTROL", "Input_Mode": 1})
+        _send_vendor(rig, db06, "Axis0_Set_Axis_State", {"Axis_Requested_State": "CLOSED_LOOP_CONTROL"})
+        _send_vendor(rig, db06, "Axis0_Set_Input_Torque", {"Input_Torque": 0.5})
+        rig.service(MS)
+        rig.service(52 * MS)  # > 50 ms without a frame
+        hb = _heartbeats(_vendor_decode(db06, rig.service(100 * MS)))
+        assert hb == [{"Axis_Error": "WATCHDOG_TIMER_EXPIRED", "Axis_State": "IDLE", "Procedure_Result": "SUCCESS",
+                       "Trajectory_Done_Flag": 1}]
+        rig.send(0x003, remote=True, dlc=8)
+        assert _vendor_decode(db06, rig.service()) == [
+            ("Axis0_Get_Error", {"Active_Errors": "WATCHDOG_TIMER_EXPIRED", "Disarm_Reason": "WATCHDOG_TIMER_EXPIRED"})]
+        _send_vendor(rig, db06, "Axis0_Clear_Errors", {"Identify": 0})  # one byte in 0.6.x
+        hb = _heartbeats(_vendor_decode(db06, rig.service(200 * MS)))
+        assert [h["Axis_Error"] for h in hb] == ["NONE"] and rig.emu.stats["rx_malformed"] == 0
+        rig.send(0x018)  # a 0-byte Clear_Errors is malformed for 0.6.x
+        rig.service()
+        assert rig.emu.stats["rx_malformed"] == 1
+    finally:
+        rig.close()
