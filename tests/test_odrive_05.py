@@ -549,9 +549,15 @@ def test_driver_against_the_05_emulator(odrive05: tuple[Emulator, DriveGroup, ca
 # ---------------------------------------------------------------------------------------------
 
 
-def test_odrive_can_client_against_the_05_emulator(virtual_channel: str) -> None:
+def test_odrive_can_client_against_the_05_emulator(virtual_channel: str, monkeypatch: pytest.MonkeyPatch) -> None:
     import odrive_can  # the `test` extra: odrive-can>=1.4,<2 (1.x speaks 0.5.6; 2.x is for 0.6.x boards)
+    import odrive_can.odrive
     from odrive_can.odrive import DriveError as ClientDriveError
+
+    def no_bus_of_its_own() -> None:  # without a bus (and with CI=true) it would open UDP multicast
+        raise AssertionError("odrive-can tried to open a bus of its own")
+
+    monkeypatch.setattr(odrive_can.odrive, "get_can_bus", no_bus_of_its_own)
 
     cfg = make_config(family="odrive", stages=[stage("coarse", 0)],
                       odrive={"firmware": "0.5", "watchdog_timeout_s": 0.3, "heartbeat_period_s": 0.02,
