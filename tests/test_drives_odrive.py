@@ -93,9 +93,10 @@ def test_configure_and_enable(rig: Rig) -> None:
 
 
 def test_configure_without_axis_times_out(rig: Rig) -> None:
-    rig.axis.heartbeats = False
-    with pytest.raises(TimeoutError_, match="no heartbeat"):
-        rig.drive.configure()
+    # a node nobody answers for (silencing the running fake raced its first heartbeat: seen under load)
+    absent = ODriveDrive("coarse", 5, rig.transport, SCALING, ODriveOptions(configure_timeout_s=0.3))
+    with pytest.raises(TimeoutError_, match=r"ODrive node 5 not ready within 0\.3 s \(no heartbeat\)"):
+        absent.configure()
 
 
 def test_enable_timeout_names_the_state(rig: Rig) -> None:
