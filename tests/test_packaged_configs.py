@@ -34,7 +34,7 @@ def test_every_shipped_file_is_declared_package_data() -> None:
         "package-data"]["rmtc_hil"]
     for top in ("configs", "drivers"):
         for f in (REPO / top).rglob("*"):
-            if f.is_file():
+            if f.is_file() and not f.name.startswith("."):  # (.gitattributes: git's, not data)
                 rel = f.relative_to(REPO).as_posix()
                 assert any(fnmatch(rel, p) and rel.count("/") == p.count("/") for p in patterns), rel
 

@@ -74,6 +74,13 @@ def run(args: argparse.Namespace) -> int:
         "lateness_max_s": timing.get("lateness_max_s"),
         "compute_p99_s": timing.get("compute_p99_s"),
         "compute_p50_s": timing.get("compute_p50_s"),
+        # the cycle's time minus the in-process emulator's (its plant, its SDO/PDO answers): the daemon's
+        # own work per cycle, as on a real bus where the drives compute on their own hardware
+        "daemon_compute_p50_s": timing.get("daemon_compute_p50_s"),
+        "daemon_compute_p99_s": timing.get("daemon_compute_p99_s"),
+        "daemon_compute_max_s": timing.get("daemon_compute_max_s"),
+        "emulator_compute_p50_s": timing.get("peer_p50_s"),
+        "emulator_compute_p99_s": timing.get("peer_p99_s"),
         "latency_p99_s": timing.get("latency_p99_s"),
         "latency_p50_s": timing.get("latency_p50_s"),
         "bus_load": bus_load(frames, rate, cfg.drives.bus.bitrate, Stuffing.NONE),
