@@ -33,10 +33,8 @@ script:
   moves_m: [0.05, -0.03, 0.08, 0.0]
 emulator:
   family: cia402
-  period_s: 0.001
   clock: lockstep
   seed: 0
-  bus: {interface: virtual, channel: rmtc-demo}
   stages:
     - name: coarse
       node_id: 1

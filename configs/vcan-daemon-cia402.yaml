@@ -14,7 +14,6 @@ drives:
   axes:
     - {name: coarse, node_id: 1}
     - {name: fine, node_id: 2}
-  cycle_period_s: 0.001            # SYNC period (0x1006); = loop.period_s
   heartbeat_period_s: 0.05         # the drives' heartbeat (0x1017)
   heartbeat_timeout_s: 1.0         # the daemon declares a drive lost after this
   master_heartbeat_period_s: 0.05  # the daemon's own heartbeat (0x77F)

@@ -14,7 +14,6 @@ drives:
   axes:
     - {name: coarse, node_id: 0}
     - {name: fine, node_id: 1}
-  cycle_period_s: 0.001            # = loop.period_s
   heartbeat_period_s: 0.05         # the axes' heartbeat rate (can.heartbeat_msg_rate_ms)
   heartbeat_timeout_s: 1.0         # the daemon declares a drive lost after this
   configure_timeout_s: 10.0

@@ -81,3 +81,32 @@ def test_file_errors(tmp_path: Path) -> None:
     empty.write_text("")
     with pytest.raises(ConfigError, match="count: missing required key"):
         load(Outer, empty)
+
+
+# --- one key per fact: the period and the in-process emulator's bus ---------------------------------
+
+
+def test_the_period_is_loop_period_s_alone(tmp_path: Path) -> None:
+    import yaml
+
+    from rmtc_hil.config.resources import packaged_config
+    from rmtc_hil.config.system import load_system
+
+    demo = yaml.safe_load(packaged_config("demo").read_text(encoding="utf-8"))
+    demo["loop"]["period_s"] = 0.002
+    p = tmp_path / "d.yaml"
+    p.write_text(yaml.safe_dump(demo), encoding="utf-8")
+    cfg = load_system(p)
+    assert cfg.loop.period_s == cfg.drives.cycle_period_s == 0.002
+    assert cfg.emulator is not None and cfg.emulator.period_s == 0.002
+    for section, key, value, why in (
+        ("drives", "cycle_period_s", 0.002, "loop.period_s alone: the drives' SYNC"),
+        ("emulator", "period_s", 0.001, "loop.period_s alone: the in-process emulator follows it"),
+        ("emulator", "bus", {"interface": "virtual", "channel": "x"}, "answers on the drives' bus"),
+    ):
+        bad = yaml.safe_load(yaml.safe_dump(demo))
+        bad[section][key] = value
+        p.write_text(yaml.safe_dump(bad), encoding="utf-8")
+        with pytest.raises(ConfigError) as exc:
+            load_system(p)
+        assert str(exc.value).startswith(f"{p}: {section}.{key}: ") and why in str(exc.value), str(exc.value)

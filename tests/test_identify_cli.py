@@ -122,7 +122,6 @@ def _bus_config(tmp_path: Path, channel: str) -> Path:
     """demo.yaml with a coarse stage that is not the paper's: H = 0.35, c = 3.1, C_f = 0.17/0.21."""
     cfg = yaml.safe_load((CONFIGS / "demo.yaml").read_text())
     cfg["drives"]["channel"] = channel
-    cfg["emulator"]["bus"]["channel"] = channel
     cfg["emulator"]["stages"][0]["plant"] = {
         "a": TRUE.a, "b": TRUE.b, "coulomb_pos_v": TRUE.coulomb_pos_v, "coulomb_neg_v": TRUE.coulomb_neg_v,
     }

@@ -647,6 +647,8 @@ def test_daemon_config_refuses_an_emulator_of_another_firmware(tmp_path: Path) -
     emulator = yaml.safe_load((ROOT / "configs" / "vcan-emulator-odrive.yaml").read_text())
     emulator.setdefault("odrive", {})["firmware"] = "0.5"
     emulator["scaling_table"] = str(DRIVERS / "scaling.yaml")
+    for derived in ("period_s", "bus"):  # a daemon config's emulator takes these from loop/drives
+        emulator.pop(derived, None)
     daemon["emulator"] = emulator
     path = tmp_path / "daemon.yaml"
     path.write_text(yaml.safe_dump(daemon))

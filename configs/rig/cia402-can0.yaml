@@ -23,7 +23,6 @@ drives:
     # supervisor's limits below (null: 0x607D left as the drive has it)
     - {name: coarse, node_id: 1, software_limits_m: [-0.055, 0.055]}     # CHANGE: inside the travel
     - {name: fine, node_id: 2, software_limits_m: [-0.0006, 0.0006]}     # CHANGE: just beyond ±R
-  cycle_period_s: 0.001            # SYNC period, written to 0x1006 (1000 µs); = loop.period_s
   heartbeat_period_s: 0.02         # the drives' heartbeat, written to 0x1017 (20 ms)
   heartbeat_timeout_s: 0.1         # the daemon declares a drive lost after 100 ms without one
   master_node_id: 127              # the daemon's own heartbeat, COB-ID 0x77F (no drive may use node 127)

@@ -30,7 +30,6 @@ drives:
     # (software_limits_m is CiA 402 only: on an ODrive set its own limits with odrivetool)
     - {name: coarse, node_id: 0}
     - {name: fine, node_id: 1}
-  cycle_period_s: 0.001            # the loop period (ODrive has no SYNC: Set_Input_Torque every cycle)
   heartbeat_period_s: 0.02         # CHANGE with heartbeat_msg_rate_ms: what the axes are set to send
                                    # (CAN Simple cannot write it; the daemon only checks timeout > period)
   heartbeat_timeout_s: 0.1         # the daemon declares an axis lost after 100 ms without a heartbeat

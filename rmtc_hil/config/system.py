@@ -15,11 +15,12 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from rmtc_hil.config.daemon import CtlConfig, LoopConfig, RtConfig, SafetyConfig
 from rmtc_hil.config.drives import BusOverride, DrivesConfig, Interface, rebase
 from rmtc_hil.config.emulator import EmulatorConfig, family_timing
-from rmtc_hil.config.loader import field_, load
+from rmtc_hil.config.loader import build, field_, read_yaml
 from rmtc_hil.config.resources import packaged_config
 from rmtc_hil.core.controllers import ControllerGains, ControllerKind
 from rmtc_hil.core.design import GainDesign
@@ -115,6 +116,15 @@ class SystemConfig:
     script: ScriptConfig = field(default_factory=ScriptConfig)
     name: str = ""
 
+    def __post_init__(self) -> None:
+        # One period: loop.period_s. The drives' SYNC / command period and the in-process emulator's
+        # are derived from it here (load_system refuses them as keys of a daemon config).
+        period = self.loop.period_s
+        if self.drives.cycle_period_s != period:
+            object.__setattr__(self, "drives", dataclasses.replace(self.drives, cycle_period_s=period))
+        if self.emulator is not None and self.emulator.period_s != period:
+            object.__setattr__(self, "emulator", dataclasses.replace(self.emulator, period_s=period))
+
     @property
     def dual(self) -> bool:
         return self.control.fine is not None
@@ -133,18 +143,10 @@ class SystemConfig:
             raise ValueError(
                 f"safety: fine.range_m {fine_safety.range_m} exceeds control.fine.range_m {fine_ctl.range_m}"
             )
-        if abs(self.loop.period_s - self.drives.cycle_period_s) > 1e-12:
-            raise ValueError(
-                f"loop: period_s {self.loop.period_s} differs from drives.cycle_period_s {self.drives.cycle_period_s}"
-            )
         try:
             self.control.resolved_timing(self.drives.protocol.family).validate_for(self.loop.period_s)
         except ValueError as exc:
             raise ValueError(f"control: timing.{exc}") from None
-        if self.emulator is not None and abs(self.emulator.period_s - self.loop.period_s) > 1e-12:
-            raise ValueError(
-                f"emulator: period_s {self.emulator.period_s} differs from loop.period_s {self.loop.period_s}"
-            )
         emu = self.emulator
         if (emu is not None and emu.family is DriveFamily.ODRIVE and self.drives.protocol.family is DriveFamily.ODRIVE
                 and emu.odrive.firmware is not self.drives.odrive_firmware):
@@ -171,7 +173,9 @@ def load_system(path: str | Path, bus: BusOverride | None = None) -> SystemConfi
     Relative paths of input files in it (``drives.scaling_file``, ``drives.eds_file``, and in an
     ``emulator:`` section ``scaling_table`` and ``cia402.eds``) are resolved against the folder of
     the file, not the current directory, and the drives' scaling table and EDS are read here."""
-    cfg = load(SystemConfig, path)
+    data = read_yaml(path)
+    _refuse_derived_keys(data, path)
+    cfg = build(SystemConfig, data, file=str(path))
     base = Path(path).resolve().parent
     try:
         drives = cfg.drives.with_bus(bus)
@@ -185,6 +189,24 @@ def load_system(path: str | Path, bus: BusOverride | None = None) -> SystemConfi
             cia402=dataclasses.replace(emu.cia402, eds=rebase(emu.cia402.eds, base))))
     cfg.drives.check_files(str(path))
     return cfg
+
+
+#: keys a daemon config must not set: each is derived from one other key
+DERIVED_KEYS = {
+    ("drives", "cycle_period_s"): "the control period is loop.period_s alone: the drives' SYNC/command period "
+                                  "follows it",
+    ("emulator", "period_s"): "the control period is loop.period_s alone: the in-process emulator follows it",
+    ("emulator", "bus"): "the in-process emulator answers on the drives' bus (drives.interface/channel)",
+}
+
+
+def _refuse_derived_keys(data: Any, path: str | Path) -> None:
+    if not isinstance(data, dict):
+        return  # build() names the problem
+    for (section, key), why in DERIVED_KEYS.items():
+        sec = data.get(section)
+        if isinstance(sec, dict) and key in sec:
+            raise ConfigError(f"{why}; remove this key", file=str(path), key=f"{section}.{key}")
 
 
 def refuse_virtual_without_emulator(cfg: SystemConfig, command: str) -> None:
