@@ -6,7 +6,8 @@ strings, enums, optional values, tuples, nested dataclasses) and against bounds 
 field's metadata, and raises :class:`~rmtc_hil.errors.ConfigError` naming the file, the dotted
 key, the value and what was expected.
 
-Bounds are declared with :func:`field_` (``ge``, ``gt``, ``le``, ``lt``). A dataclass may define
+Bounds are declared with :func:`field_` (``ge``, ``gt``, ``le``, ``lt``; defined in
+:mod:`rmtc_hil.core.params` so that core parameter types can declare theirs, re-exported here). A dataclass may define
 ``_validate(self) -> None`` (or ``__post_init__``) raising ``ValueError("key: message")`` for
 cross-field checks; the key is reported relative to the section. Core parameter dataclasses use
 ``__post_init__`` so they validate themselves wherever they are built, and configs nest them.
@@ -25,6 +26,7 @@ from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
 import yaml
 
+from rmtc_hil.core.params import field_ as field_  # re-exported: every config section declares its bounds with it
 from rmtc_hil.errors import ConfigError, short_repr
 
 T = TypeVar("T")
@@ -35,23 +37,6 @@ MAX_INT = 2**53
 MAX_STRING = 4096  #: characters in any string value (a path at most PATH_MAX)
 
 _MISSING = dataclasses.MISSING
-
-
-def field_(
-    default: Any = _MISSING,
-    *,
-    ge: float | None = None,
-    gt: float | None = None,
-    le: float | None = None,
-    lt: float | None = None,
-    doc: str = "",
-    default_factory: Any = _MISSING,
-) -> Any:
-    """A dataclass field with bounds that :func:`build` enforces."""
-    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "doc": doc}
-    if default_factory is not _MISSING:
-        return dataclasses.field(default_factory=default_factory, metadata=meta)
-    return dataclasses.field(default=default, metadata=meta)
 
 
 def _describe(tp: Any) -> str:

@@ -44,7 +44,7 @@ import math
 from collections import deque
 from typing import NamedTuple
 
-from rmtc_hil.config.daemon import CoarseLimits, FineLimits, RangeAction, SafetyConfig
+from rmtc_hil.core.limits import CoarseLimits, FineLimits, RangeAction, SafetyConfig
 from rmtc_hil.errors import SafetyTrip
 
 COARSE, FINE = 0, 1
