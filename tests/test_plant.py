@@ -161,3 +161,26 @@ def test_from_h_c_experiment_values() -> None:
 def test_negative_friction_names_its_key() -> None:
     with pytest.raises(ValueError, match="coulomb_neg_v"):
         StageParams(10, 5, 0.1, -0.1)
+
+
+@pytest.mark.parametrize(("a", "b", "key"), [
+    (-1.0, 5.0, "a"), (math.nan, 5.0, "a"), (math.inf, 5.0, "a"), (True, 5.0, "a"), (1e11, 5.0, "a"),
+    (10.0, 0.0, "b"), (10.0, -5.0, "b"), (10.0, math.nan, "b"), (10.0, 1e-300, "b"), (10.0, 1e11, "b"),
+])
+def test_every_ab_type_has_the_one_validation(a: float, b: float, key: str) -> None:
+    """Nominal, StageParams, MovePlant and NominalModel validate (a, b) with check_plant_ab alone:
+    the same bad pair gives the same message, keyed by the field."""
+    from rmtc_hil.core.controllers import NominalModel
+    from rmtc_hil.core.moves import MovePlant
+    from rmtc_hil.core.plant import Nominal, check_plant_ab
+
+    with pytest.raises(ValueError) as ref:
+        check_plant_ab(a, b)
+    message = str(ref.value)
+    assert message.startswith(f"{key}: ")
+    builders = (lambda: Nominal(a, b), lambda: StageParams(a, b), lambda: MovePlant(a, b),
+                lambda: NominalModel.of(a, b, 1e-3))
+    for build in builders:
+        with pytest.raises(ValueError) as info:
+            build()
+        assert str(info.value) == message

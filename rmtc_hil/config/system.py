@@ -22,8 +22,8 @@ from rmtc_hil.config.loader import field_, load
 from rmtc_hil.core.controllers import ControllerGains, ControllerKind
 from rmtc_hil.core.design import GainDesign
 from rmtc_hil.core.dual import FineStageGains, NmcGains
+from rmtc_hil.core.plant import Nominal
 from rmtc_hil.core.protocol.scaling import DriveFamily
-from rmtc_hil.core.sim import Nominal
 from rmtc_hil.core.timing import DriveTiming, TimingPreset, resolve
 
 __all__ = ["ControlConfig", "FineControl", "GainDesign", "ScriptConfig", "SystemConfig", "TelemetryConfig",

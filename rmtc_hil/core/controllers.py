@@ -46,6 +46,8 @@ from typing import Any
 import numpy as np
 
 from rmtc_hil.core.filters import FirstOrderFilter, SecondOrderFilter, Signal, VelocityFilter
+from rmtc_hil.core.params import check, finite
+from rmtc_hil.core.plant import check_plant_ab, zoh_model
 from rmtc_hil.core.predictor import AugmentedModel, DelayPredictor
 from rmtc_hil.core.timing import DriveTiming
 
@@ -89,26 +91,17 @@ class ErrorRateMode(enum.Enum):
 # --------------------------------------------------------------------------- parameters
 
 
-def _check(cond: bool, field: str, message: str) -> None:
-    if not cond:
-        raise ValueError(f"{field}: {message}")
-
-
-def _finite(x: float) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
-
 def check_loop_gains(g: Any) -> None:
     """The checks every PD + Q-filter + (39) gain set shares (coarse and fine stage):
     k_p, k_d >= 0, u_max_v > 0, q_gain > 0, q_pole and velocity_filter_w in [0, 1), all finite."""
     for name in ("k_p", "k_d", "u_max_v", "q_gain", "q_pole", "velocity_filter_w"):
-        _check(_finite(getattr(g, name)), name, f"must be a finite number, got {getattr(g, name)!r}")
-    _check(g.k_p >= 0.0, "k_p", f"must be >= 0, got {g.k_p}")
-    _check(g.k_d >= 0.0, "k_d", f"must be >= 0, got {g.k_d}")
-    _check(g.u_max_v > 0.0, "u_max_v", f"must be > 0, got {g.u_max_v}")
-    _check(g.q_gain > 0.0, "q_gain", f"must be > 0, got {g.q_gain}")
-    _check(0.0 <= g.q_pole < 1.0, "q_pole", f"must be in [0, 1), got {g.q_pole}")
-    _check(0.0 <= g.velocity_filter_w < 1.0, "velocity_filter_w", f"must be in [0, 1), got {g.velocity_filter_w}")
+        check(finite(getattr(g, name)), name, f"must be a finite number, got {getattr(g, name)!r}")
+    check(g.k_p >= 0.0, "k_p", f"must be >= 0, got {g.k_p}")
+    check(g.k_d >= 0.0, "k_d", f"must be >= 0, got {g.k_d}")
+    check(g.u_max_v > 0.0, "u_max_v", f"must be > 0, got {g.u_max_v}")
+    check(g.q_gain > 0.0, "q_gain", f"must be > 0, got {g.q_gain}")
+    check(0.0 <= g.q_pole < 1.0, "q_pole", f"must be in [0, 1), got {g.q_pole}")
+    check(0.0 <= g.velocity_filter_w < 1.0, "velocity_filter_w", f"must be in [0, 1), got {g.velocity_filter_w}")
 
 
 @dataclass(frozen=True)
@@ -143,9 +136,9 @@ class ControllerGains:
 
     def __post_init__(self) -> None:
         check_loop_gains(self)
-        _check(isinstance(self.error_rate, ErrorRateMode), "error_rate", "must be an ErrorRateMode")
-        _check(self.q_order in (1, 2) and not isinstance(self.q_order, bool), "q_order",
-               f"must be 1 or 2, got {self.q_order!r}")
+        check(isinstance(self.error_rate, ErrorRateMode), "error_rate", "must be an ErrorRateMode")
+        check(self.q_order in (1, 2) and not isinstance(self.q_order, bool), "q_order",
+              f"must be 1 or 2, got {self.q_order!r}")
 
 
 def q_text(q_gain: float, q_pole: float, q_order: int = 1) -> str:
@@ -172,13 +165,13 @@ class PtosParams:
 
     def __post_init__(self) -> None:
         for name in ("y_l_m", "phi_m", "k1_s", "u_scale_v", "u_max_v", "velocity_filter_w"):
-            _check(_finite(getattr(self, name)), name, f"must be a finite number, got {getattr(self, name)!r}")
-        _check(self.y_l_m > 0.0, "y_l_m", f"must be > 0, got {self.y_l_m}")
-        _check(self.phi_m > 0.0, "phi_m", f"must be > 0, got {self.phi_m}")
-        _check(self.k1_s >= 0.0, "k1_s", f"must be >= 0, got {self.k1_s}")
-        _check(self.u_scale_v > 0.0, "u_scale_v", f"must be > 0, got {self.u_scale_v}")
-        _check(self.u_max_v > 0.0, "u_max_v", f"must be > 0, got {self.u_max_v}")
-        _check(
+            check(finite(getattr(self, name)), name, f"must be a finite number, got {getattr(self, name)!r}")
+        check(self.y_l_m > 0.0, "y_l_m", f"must be > 0, got {self.y_l_m}")
+        check(self.phi_m > 0.0, "phi_m", f"must be > 0, got {self.phi_m}")
+        check(self.k1_s >= 0.0, "k1_s", f"must be >= 0, got {self.k1_s}")
+        check(self.u_scale_v > 0.0, "u_scale_v", f"must be > 0, got {self.u_scale_v}")
+        check(self.u_max_v > 0.0, "u_max_v", f"must be > 0, got {self.u_max_v}")
+        check(
             0.0 <= self.velocity_filter_w < 1.0,
             "velocity_filter_w",
             f"must be in [0, 1), got {self.velocity_filter_w}",
@@ -196,9 +189,9 @@ class PtosParams:
 
 def ptos_continuous_set(a: float, b: float, y_l_m: float) -> tuple[float, float, float]:
     """(v_l, k1, Φ) of the continuity-derived PTOS for plant (a, b) and linear width y_l."""
-    _check(_finite(a) and a > 0.0, "a", f"must be > 0, got {a}")
-    _check(_finite(b) and b > 0.0, "b", f"must be > 0, got {b}")
-    _check(_finite(y_l_m) and y_l_m > 0.0, "y_l_m", f"must be > 0, got {y_l_m}")
+    check(finite(a) and a > 0.0, "a", f"must be > 0, got {a}")
+    check(finite(b) and b > 0.0, "b", f"must be > 0, got {b}")
+    check(finite(y_l_m) and y_l_m > 0.0, "y_l_m", f"must be > 0, got {y_l_m}")
     v_l = 0.5 * (a * y_l_m + math.sqrt(a * a * y_l_m * y_l_m + 4.0 * b * y_l_m))
     k1 = v_l / (b + a * v_l)
     # Φ = y_l − [v_l/a − (b/a²)ln(1 + a v_l/b)], the bracket written without cancellation
@@ -237,14 +230,9 @@ class NominalModel:
 
     @classmethod
     def of(cls, a: float, b: float, period_s: float) -> NominalModel:
-        _check(_finite(a) and a >= 0.0, "a", f"must be >= 0, got {a}")
-        _check(_finite(b) and b > 0.0, "b", f"must be > 0, got {b}")
-        _check(_finite(period_s) and period_s > 0.0, "period_s", f"must be > 0, got {period_s}")
-        from rmtc_hil.core.plant import check_plant_ab, zoh_model  # the one definition of (37)
-
         check_plant_ab(a, b)
-
-        am, bm = zoh_model(a, b, period_s)
+        check(finite(period_s) and period_s > 0.0, "period_s", f"must be > 0, got {period_s}")
+        am, bm = zoh_model(a, b, period_s)  # the one definition of (37)
         b1, b2 = float(bm[0]), float(bm[1])
         nb = b1 * b1 + b2 * b2
         return cls(a, b, period_s, float(am[0, 1]), float(am[1, 1]), b1, b2, b1 / nb, b2 / nb)
@@ -472,8 +460,8 @@ class TrackingController:
 
     def __init__(self, kind: ControllerKind, model: NominalModel, gains: ControllerGains | None = None, *,
                  input_delay_samples: int = 0, timing: DriveTiming | None = None) -> None:
-        _check(not kind.is_ptos, "kind", f"{kind.value} is not a tracking law; use PtosController")
-        _check(input_delay_samples >= 0, "input_delay_samples", f"must be >= 0, got {input_delay_samples}")
+        check(not kind.is_ptos, "kind", f"{kind.value} is not a tracking law; use PtosController")
+        check(input_delay_samples >= 0, "input_delay_samples", f"must be >= 0, got {input_delay_samples}")
         self.kind = kind
         self.model = model
         self.gains = gains if gains is not None else ControllerGains()
@@ -620,9 +608,9 @@ class PtosController:
 
     def __init__(self, kind: ControllerKind, a: float, b: float, period_s: float,
                  params: PtosParams | None = None) -> None:
-        _check(kind.is_ptos, "kind", f"{kind.value} is not a PTOS law")
-        _check(_finite(a) and a > 0.0, "a", f"must be > 0, got {a}")
-        _check(_finite(b) and b > 0.0, "b", f"must be > 0, got {b}")
+        check(kind.is_ptos, "kind", f"{kind.value} is not a PTOS law")
+        check(finite(a) and a > 0.0, "a", f"must be > 0, got {a}")
+        check(finite(b) and b > 0.0, "b", f"must be > 0, got {b}")
         if params is None:
             params = PtosParams.continuous(a, b) if kind is ControllerKind.PTOS_CONTINUOUS else PtosParams()
         self.kind = kind

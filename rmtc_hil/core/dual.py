@@ -27,7 +27,6 @@ ACCELERATION of (n1, n2), not the reaction of the two feedback loops to the null
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 
 from rmtc_hil.core.controllers import (
@@ -46,17 +45,8 @@ from rmtc_hil.core.controllers import (
     zeros_like,
 )
 from rmtc_hil.core.filters import Signal, VelocityFilter
+from rmtc_hil.core.params import check, finite
 from rmtc_hil.core.timing import DriveTiming
-
-
-def _check(cond: bool, field: str, message: str) -> None:
-    if not cond:
-        raise ValueError(f"{field}: {message}")
-
-
-def _finite(x: float) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
 
 # --------------------------------------------------------------------------- (28)–(29)
 
@@ -101,7 +91,7 @@ class FineStageGains:
 
     def __post_init__(self) -> None:
         check_loop_gains(self)
-        _check(isinstance(self.compensation, FineCompensation), "compensation", "must be a FineCompensation")
+        check(isinstance(self.compensation, FineCompensation), "compensation", "must be a FineCompensation")
 
 
 @dataclass(frozen=True)
@@ -113,18 +103,18 @@ class NmcGains:
     k_d: float = 40.0  #: V/(m/s)
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.enabled, bool), "enabled", f"must be true or false, got {self.enabled!r}")
+        check(isinstance(self.enabled, bool), "enabled", f"must be true or false, got {self.enabled!r}")
         for name in ("k_p", "k_d"):
             v = getattr(self, name)
-            _check(_finite(v) and v >= 0.0, name, f"must be a finite number >= 0, got {v!r}")
+            check(finite(v) and v >= 0.0, name, f"must be a finite number >= 0, got {v!r}")
 
 
 class NullMotionController:
     """(33)–(34): the null-motion inputs (n1, n2) from the fine stage's position and velocity."""
 
     def __init__(self, gains: NmcGains, h1: float, h2: float) -> None:
-        _check(_finite(h1) and h1 > 0.0, "h1", f"must be > 0, got {h1}")
-        _check(_finite(h2) and h2 > 0.0, "h2", f"must be > 0, got {h2}")
+        check(finite(h1) and h1 > 0.0, "h1", f"must be > 0, got {h1}")
+        check(finite(h2) and h2 > 0.0, "h2", f"must be > 0, got {h2}")
         self.gains = gains
         self.c1 = -h1 / (h1 + h2)
         self.c2 = h2 / (h1 + h2)
@@ -150,7 +140,7 @@ class FineController:
                  error_rate: ErrorRateMode = ErrorRateMode.FILTERED_DIFFERENCE, *,
                  input_delay_samples: int = 0, timing: DriveTiming | None = None,
                  delay_compensation: bool = True) -> None:
-        _check(_finite(range_m) and range_m > 0.0, "range_m", f"must be > 0, got {range_m}")
+        check(finite(range_m) and range_m > 0.0, "range_m", f"must be > 0, got {range_m}")
         self.model = model
         self.gains = gains
         self.range_m = float(range_m)
@@ -258,7 +248,7 @@ class DualStageController:
     """Fig. 6: coarse tracking law + fine end-point corrector (28)–(29) + optional NMC (33)–(34)."""
 
     def __init__(self, coarse: TrackingController, fine: FineController, nmc: NullMotionController) -> None:
-        _check(not coarse.kind.is_ptos, "coarse", "the coarse stage needs a tracking law (not PTOS)")
+        check(not coarse.kind.is_ptos, "coarse", "the coarse stage needs a tracking law (not PTOS)")
         self.coarse = coarse
         self.fine = fine
         self.nmc = nmc

@@ -38,8 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rmtc_hil.core.plant import MassDamperPlant, StageParams
-from rmtc_hil.core.sim import Nominal
+from rmtc_hil.core.plant import MassDamperPlant, Nominal, StageParams
 from rmtc_hil.errors import IdentificationError
 
 FloatArray = NDArray[np.float64]
@@ -633,7 +632,7 @@ class IdentifiedStage:
     """One identified stage as written by ``rmtc-hil identify``.
 
     ``plant`` is a :class:`StageParams` mapping (the emulator's ``stages[].plant``, the simulator's
-    scenario), ``nominal`` the :class:`~rmtc_hil.core.sim.Nominal` ``{a, b}`` of the daemon's
+    scenario), ``nominal`` the :class:`~rmtc_hil.core.plant.Nominal` ``{a, b}`` of the daemon's
     ``control.nominal`` / ``control.fine.nominal``; the rest documents the fit.
     """
 

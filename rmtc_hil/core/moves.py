@@ -58,10 +58,6 @@ class MovePlant:
     coulomb_v: float = 0.0  #: Coulomb friction C_f [V]; > 0 plans with Remark 1
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.a) and self.a >= 0):
-            raise ValueError(f"a: got {self.a!r}, expected a finite number >= 0")
-        if not (math.isfinite(self.b) and self.b > 0):
-            raise ValueError(f"b: got {self.b!r}, expected a finite number > 0")
         check_plant_ab(self.a, self.b)
         if not (math.isfinite(self.u_nominal_v) and self.u_nominal_v > 0):
             raise ValueError(f"u_nominal_v: got {self.u_nominal_v!r}, expected a finite number > 0")

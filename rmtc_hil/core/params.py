@@ -1,5 +1,8 @@
 """Helpers for the core's frozen parameter dataclasses (pure: no I/O, no config imports).
 
+:func:`check` and :func:`finite` are the one form of the ``__post_init__`` checks: a failed check
+raises ``ValueError("<field>: <message>")``, which the config loader reports at that key.
+
 :func:`field_` declares a field's bounds (``ge``, ``gt``, ``le``, ``lt``) and a one-line ``doc`` as
 dataclass metadata. The core only declares them; :func:`rmtc_hil.config.loader.build` reads them
 when it validates a YAML mapping into the dataclass (and names the key, the value and the bound).
@@ -8,6 +11,7 @@ when it validates a YAML mapping into the dataclass (and names the key, the valu
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 _MISSING = dataclasses.MISSING
@@ -28,3 +32,14 @@ def field_(
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
+
+
+def check(cond: bool, field: str, message: str) -> None:
+    """ValueError ``"<field>: <message>"`` unless ``cond`` (the key prefix lets a config name the key)."""
+    if not cond:
+        raise ValueError(f"{field}: {message}")
+
+
+def finite(x: object) -> bool:
+    """True for a finite int or float (a bool is not a number here)."""
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from rmtc_hil.core.params import finite
+
 FloatArray = NDArray[np.float64]
 
 _SERIES_X = 1e-4
@@ -58,11 +60,32 @@ B_MAX = 1e6
 
 
 def check_plant_ab(a: float, b: float) -> None:
-    """ValueError ``"a: …"`` / ``"b: …"`` unless 0 <= a <= A_MAX and B_MIN <= b <= B_MAX (finite)."""
-    if not (isinstance(a, int | float) and math.isfinite(a) and 0.0 <= a <= A_MAX):
+    """The one validation of a plant's (a, b): ValueError ``"a: …"`` / ``"b: …"`` unless both are finite
+    numbers (not bools) with 0 <= a <= A_MAX and B_MIN <= b <= B_MAX. Every (a, b) type calls it."""
+    if not finite(a):
+        raise ValueError(f"a: expected a finite number, got {a!r}")
+    if a < 0:
+        raise ValueError(f"a: expected a >= 0 (a = c/H), got {a!r}")
+    if a > A_MAX:
         raise ValueError(f"a: expected a = c/H in [0, {A_MAX:g}] 1/s, got {a!r}")
-    if not (isinstance(b, int | float) and math.isfinite(b) and B_MIN <= b <= B_MAX):
+    if not finite(b):
+        raise ValueError(f"b: expected a finite number, got {b!r}")
+    if b <= 0:
+        raise ValueError(f"b: expected b > 0 (b = 1/H), got {b!r}")
+    if not B_MIN <= b <= B_MAX:
         raise ValueError(f"b: expected b = 1/H in [{B_MIN:g}, {B_MAX:g}] m/s²/V, got {b!r}")
+
+
+@dataclass(frozen=True)
+class Nominal:
+    """The (a, b) model of a stage, ÿ + aẏ = b·u: what a control law is designed on and a move is
+    planned on (the configs' ``nominal``). The real plant, with friction, is :class:`StageParams`."""
+
+    a: float = 10.0
+    b: float = 5.0
+
+    def __post_init__(self) -> None:
+        check_plant_ab(self.a, self.b)
 
 
 @dataclass(frozen=True)
@@ -81,17 +104,13 @@ class StageParams:
     stiction_neg_v: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("a", "b", "coulomb_pos_v", "coulomb_neg_v", "stiction_pos_v", "stiction_neg_v"):
+        check_plant_ab(self.a, self.b)
+        for name in ("coulomb_pos_v", "coulomb_neg_v", "stiction_pos_v", "stiction_neg_v"):
             v = getattr(self, name)
             if v is None:
                 continue
             if not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
-        if self.a < 0:
-            raise ValueError(f"a: expected a >= 0 (a = c/H), got {self.a}")
-        if self.b <= 0:
-            raise ValueError(f"b: expected b > 0 (b = 1/H), got {self.b}")
-        check_plant_ab(self.a, self.b)
         for name in ("coulomb_pos_v", "coulomb_neg_v"):
             level = getattr(self, name)
             if level < 0:

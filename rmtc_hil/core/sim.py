@@ -52,7 +52,8 @@ from rmtc_hil.core.controllers import (
     make_controller,
 )
 from rmtc_hil.core.dual import DualStageController, FineStageGains, NmcGains
-from rmtc_hil.core.plant import MassDamperPlant, StageParams, check_plant_ab
+from rmtc_hil.core.params import check, finite
+from rmtc_hil.core.plant import MassDamperPlant, Nominal, StageParams
 from rmtc_hil.core.timing import DriveTiming, DriveTimingModel, TimingPreset, advance_period, resolve
 from rmtc_hil.core.trajectory import MinimumTimeTrajectory, plan
 
@@ -61,13 +62,6 @@ FloatArray = NDArray[np.float64]
 UM = 1e-6
 
 
-def _check(cond: bool, field_: str, message: str) -> None:
-    if not cond:
-        raise ValueError(f"{field_}: {message}")
-
-
-def _finite(x: float) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
 # --------------------------------------------------------------------------- scenario
@@ -87,7 +81,7 @@ class Disturbance:
     def __post_init__(self) -> None:
         for name in ("constant_v", "sine_amplitude_v", "sine_omega_rad_s", "sine_phase_rad", "step_v",
                      "step_time_s"):
-            _check(_finite(getattr(self, name)), name, f"must be a finite number, got {getattr(self, name)!r}")
+            check(finite(getattr(self, name)), name, f"must be a finite number, got {getattr(self, name)!r}")
 
     @property
     def time_varying(self) -> bool:
@@ -115,23 +109,10 @@ class Sensor:
     resolution_m: float = 0.0
 
     def __post_init__(self) -> None:
-        _check(_finite(self.noise_std_m) and self.noise_std_m >= 0.0, "noise_std_m",
-               f"must be >= 0, got {self.noise_std_m!r}")
-        _check(_finite(self.resolution_m) and self.resolution_m >= 0.0, "resolution_m",
-               f"must be >= 0, got {self.resolution_m!r}")
-
-
-@dataclass(frozen=True)
-class Nominal:
-    """The plant model the controller is designed on (ÿ + aẏ = b·u)."""
-
-    a: float = 10.0
-    b: float = 5.0
-
-    def __post_init__(self) -> None:
-        _check(_finite(self.a) and self.a >= 0.0, "a", f"must be >= 0, got {self.a!r}")
-        _check(_finite(self.b) and self.b > 0.0, "b", f"must be > 0, got {self.b!r}")
-        check_plant_ab(self.a, self.b)
+        check(finite(self.noise_std_m) and self.noise_std_m >= 0.0, "noise_std_m",
+              f"must be >= 0, got {self.noise_std_m!r}")
+        check(finite(self.resolution_m) and self.resolution_m >= 0.0, "resolution_m",
+              f"must be >= 0, got {self.resolution_m!r}")
 
 
 @dataclass(frozen=True)
@@ -159,24 +140,24 @@ class SimSettings:
         return self.resolved_timing.input_delay_samples
 
     def __post_init__(self) -> None:
-        _check(_finite(self.period_s) and self.period_s > 0.0, "period_s", f"must be > 0, got {self.period_s!r}")
-        _check(_finite(self.duration_s) and self.duration_s >= self.period_s, "duration_s",
-               f"must be >= period_s, got {self.duration_s!r}")
-        _check(_finite(self.settle_band_m) and self.settle_band_m > 0.0, "settle_band_m",
-               f"must be > 0, got {self.settle_band_m!r}")
-        _check(_finite(self.settle_hold_s) and self.settle_hold_s >= 0.0, "settle_hold_s",
-               f"must be >= 0, got {self.settle_hold_s!r}")
-        _check(self.input_delay_samples is None or (isinstance(self.input_delay_samples, int)
-                                                    and 0 <= self.input_delay_samples <= 10),
-               "input_delay_samples", f"must be an integer in [0, 10], got {self.input_delay_samples!r}")
-        _check(isinstance(self.drive_timing, TimingPreset), "drive_timing",
-               f"must be one of {[p.value for p in TimingPreset]}")
+        check(finite(self.period_s) and self.period_s > 0.0, "period_s", f"must be > 0, got {self.period_s!r}")
+        check(finite(self.duration_s) and self.duration_s >= self.period_s, "duration_s",
+              f"must be >= period_s, got {self.duration_s!r}")
+        check(finite(self.settle_band_m) and self.settle_band_m > 0.0, "settle_band_m",
+              f"must be > 0, got {self.settle_band_m!r}")
+        check(finite(self.settle_hold_s) and self.settle_hold_s >= 0.0, "settle_hold_s",
+              f"must be >= 0, got {self.settle_hold_s!r}")
+        check(self.input_delay_samples is None or (isinstance(self.input_delay_samples, int)
+                                                   and 0 <= self.input_delay_samples <= 10),
+              "input_delay_samples", f"must be an integer in [0, 10], got {self.input_delay_samples!r}")
+        check(isinstance(self.drive_timing, TimingPreset), "drive_timing",
+              f"must be one of {[p.value for p in TimingPreset]}")
         try:
             self.resolved_timing.validate_for(self.period_s)
         except ValueError as exc:
             raise ValueError(f"timing.{exc}") from None
-        _check(isinstance(self.substeps, int) and 0 <= self.substeps <= 1000, "substeps",
-               f"must be an integer in [0, 1000], got {self.substeps!r}")
+        check(isinstance(self.substeps, int) and 0 <= self.substeps <= 1000, "substeps",
+              f"must be an integer in [0, 1000], got {self.substeps!r}")
 
     @property
     def n_samples(self) -> int:
@@ -193,7 +174,7 @@ class SingleStageScenario:
     """One stage moving by ``distance_m``. ``plant`` is the REAL plant; ``nominal`` the model."""
 
     plant: StageParams = field(default_factory=lambda: StageParams(10.0, 5.0))
-    nominal: Nominal = Nominal()
+    nominal: Nominal = field(default_factory=Nominal)
     distance_m: float = 0.1
     start_m: float = 0.0
     controller: ControllerKind = ControllerKind.RMTC_FF
@@ -205,11 +186,11 @@ class SingleStageScenario:
     settings: SimSettings = SimSettings()
 
     def __post_init__(self) -> None:
-        _check(_finite(self.distance_m), "distance_m", f"must be a finite number, got {self.distance_m!r}")
-        _check(_finite(self.start_m), "start_m", f"must be a finite number, got {self.start_m!r}")
-        _check(isinstance(self.controller, ControllerKind), "controller", "must be a ControllerKind")
-        _check(_finite(self.trajectory_coulomb) and 0.0 <= self.trajectory_coulomb < 1.0, "trajectory_coulomb",
-               f"must be a normalised friction in [0, 1), got {self.trajectory_coulomb!r}")
+        check(finite(self.distance_m), "distance_m", f"must be a finite number, got {self.distance_m!r}")
+        check(finite(self.start_m), "start_m", f"must be a finite number, got {self.start_m!r}")
+        check(isinstance(self.controller, ControllerKind), "controller", "must be a ControllerKind")
+        check(finite(self.trajectory_coulomb) and 0.0 <= self.trajectory_coulomb < 1.0, "trajectory_coulomb",
+              f"must be a normalised friction in [0, 1), got {self.trajectory_coulomb!r}")
 
     def trajectory(self) -> MinimumTimeTrajectory:
         return plan(self.nominal.a, self.nominal.b, self.distance_m, self.start_m, self.trajectory_coulomb)
@@ -221,8 +202,8 @@ class DualStageScenario:
 
     coarse: StageParams = field(default_factory=lambda: StageParams(10.0, 5.0))
     fine: StageParams = field(default_factory=lambda: StageParams(10.0, 50.0))
-    coarse_nominal: Nominal = Nominal(10.0, 5.0)
-    fine_nominal: Nominal = Nominal(10.0, 50.0)
+    coarse_nominal: Nominal = field(default_factory=lambda: Nominal(10.0, 5.0))
+    fine_nominal: Nominal = field(default_factory=lambda: Nominal(10.0, 50.0))
     fine_range_m: float = 0.5e-3
     coupled: bool = False  #: the coarse stage feels the fine actuator's reaction (24)
     distance_m: float = 0.1
@@ -238,15 +219,15 @@ class DualStageScenario:
     settings: SimSettings = SimSettings()
 
     def __post_init__(self) -> None:
-        _check(_finite(self.fine_range_m) and self.fine_range_m > 0.0, "fine_range_m",
-               f"must be > 0, got {self.fine_range_m!r}")
-        _check(_finite(self.trajectory_coulomb) and 0.0 <= self.trajectory_coulomb < 1.0, "trajectory_coulomb",
-               f"must be a normalised friction in [0, 1), got {self.trajectory_coulomb!r}")
-        _check(_finite(self.distance_m), "distance_m", f"must be a finite number, got {self.distance_m!r}")
-        _check(_finite(self.start_m), "start_m", f"must be a finite number, got {self.start_m!r}")
-        _check(isinstance(self.coarse_controller, ControllerKind) and not self.coarse_controller.is_ptos,
-               "coarse_controller",
-               f"must be a tracking law (rmtc, rmtc-ff, pd, pd-po), got {self.coarse_controller!r}")
+        check(finite(self.fine_range_m) and self.fine_range_m > 0.0, "fine_range_m",
+              f"must be > 0, got {self.fine_range_m!r}")
+        check(finite(self.trajectory_coulomb) and 0.0 <= self.trajectory_coulomb < 1.0, "trajectory_coulomb",
+              f"must be a normalised friction in [0, 1), got {self.trajectory_coulomb!r}")
+        check(finite(self.distance_m), "distance_m", f"must be a finite number, got {self.distance_m!r}")
+        check(finite(self.start_m), "start_m", f"must be a finite number, got {self.start_m!r}")
+        check(isinstance(self.coarse_controller, ControllerKind) and not self.coarse_controller.is_ptos,
+              "coarse_controller",
+              f"must be a tracking law (rmtc, rmtc-ff, pd, pd-po), got {self.coarse_controller!r}")
 
     def trajectory(self) -> MinimumTimeTrajectory:
         return plan(self.coarse_nominal.a, self.coarse_nominal.b, self.distance_m, self.start_m,
@@ -260,7 +241,7 @@ def paper_case(case: int, controller: ControllerKind = ControllerKind.RMTC_FF, *
     """The paper's single-stage cases 1–4 (Section 4): nominal (10, 5), D = 0.1 m, σ = 1 µm."""
     base = StageParams(10.0, 5.0)
     plants = {1: base, 2: base.scaled(1.1, 1.1), 3: StageParams(10.0, 5.0, 0.1, 0.1), 4: base}
-    _check(case in plants, "case", f"must be 1, 2, 3 or 4, got {case!r}")
+    check(case in plants, "case", f"must be 1, 2, 3 or 4, got {case!r}")
     dist = Disturbance.paper_case4() if case == 4 else Disturbance()
     return SingleStageScenario(plant=plants[case], controller=controller, disturbance=dist, **kw)
 
@@ -962,7 +943,7 @@ def run(scenario: Scenario, seed: int = 0) -> SimResult:
 def run_batch(scenario: Scenario, seeds: Sequence[int]) -> list[SimResult]:
     """Runs for every seed, stepped together with numpy arrays (the vectorised engine)."""
     seeds = [int(s) for s in seeds]
-    _check(len(seeds) > 0, "seeds", "need at least one seed")
+    check(len(seeds) > 0, "seeds", "need at least one seed")
     if isinstance(scenario, DualStageScenario):
         return _run_dual(scenario, seeds, batch=True)
     return _run_single(scenario, seeds, batch=True)

@@ -42,6 +42,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from rmtc_hil.core.filters import Signal
+from rmtc_hil.core.params import finite
 
 #: lag sub-steps: at most this long relative to τ (each holds the exact mean of z over it; sub-steps of τ stay
 #: within 8 nm of a 50x finer reference over a 24 mm move, a tenth of an encoder count)
@@ -63,9 +64,6 @@ class TimingPreset(enum.Enum):
     CIA402_SYNC = "cia402-sync"  #: RPDO applied at the next SYNC, encoder latched at SYNC, 0.2 ms lag
     ODRIVE_ASYNC = "odrive-async"  #: torque applied on reception, encoder on the drive's 1 kHz ± 50 ppm
 
-
-def _finite(x: object) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
 @dataclass(frozen=True)
@@ -99,11 +97,11 @@ class DriveTiming:
         )
         for name, lo, hi, open_hi in checks:
             v = getattr(self, name)
-            ok = _finite(v) and lo <= v and (v < hi if open_hi else v <= hi)
+            ok = finite(v) and lo <= v and (v < hi if open_hi else v <= hi)
             if not ok:
                 rng = f"[{lo:g}, {hi:g})" if open_hi else f"[{lo:g}, {hi:g}]"
                 raise ValueError(f"{name}: expected a number in {rng}, got {v!r}")
-        if self.encoder_period_s is not None and not (_finite(self.encoder_period_s)
+        if self.encoder_period_s is not None and not (finite(self.encoder_period_s)
                                                       and 0.0 < self.encoder_period_s <= 1.0):
             raise ValueError(f"encoder_period_s: expected a number in (0, 1] or null, got {self.encoder_period_s!r}")
         if not isinstance(self.encoder_clock, EncoderClock):
@@ -221,7 +219,7 @@ class DriveTimingModel:
 
     def __init__(self, timing: DriveTiming, period_s: float, *, quantise: bool = True,
                  rng: np.random.Generator | None = None) -> None:
-        if not (_finite(period_s) and period_s > 0.0):
+        if not (finite(period_s) and period_s > 0.0):
             raise ValueError(f"period_s: expected > 0, got {period_s!r}")
         timing.validate_for(period_s)
         self.timing = timing
