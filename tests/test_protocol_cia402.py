@@ -535,3 +535,112 @@ def test_statusword_lookup_equals_standard_masks_for_every_word() -> None:
         else:
             with pytest.raises(ValueRangeError):
                 c.state_from_statusword(sw)
+
+
+# ---- the named tables the drive and the emulator share (golden values from the standards) ------
+
+
+def test_object_index_table_golden() -> None:
+    # CiA 301 communication profile (0x1000..0x1FFF) and CiA 402 device profile objects
+    assert {o.name: o.value for o in c.Obj} == {
+        "DEVICE_TYPE": 0x1000, "ERROR_REGISTER": 0x1001, "COB_ID_SYNC": 0x1005, "COMM_CYCLE_PERIOD": 0x1006,
+        "COB_ID_EMCY": 0x1014, "CONSUMER_HEARTBEAT_TIME": 0x1016, "PRODUCER_HEARTBEAT_TIME": 0x1017,
+        "IDENTITY": 0x1018, "RPDO1_COMM": 0x1400, "RPDO1_MAPPING": 0x1600, "TPDO1_COMM": 0x1800,
+        "TPDO1_MAPPING": 0x1A00, "CONTROLWORD": 0x6040, "STATUSWORD": 0x6041, "QUICK_STOP_OPTION_CODE": 0x605A,
+        "MODES_OF_OPERATION": 0x6060, "MODES_OF_OPERATION_DISPLAY": 0x6061, "POSITION_ACTUAL": 0x6064,
+        "VELOCITY_ACTUAL": 0x606C, "TARGET_TORQUE": 0x6071, "MAX_TORQUE": 0x6072, "MOTOR_RATED_TORQUE": 0x6076,
+        "TORQUE_ACTUAL": 0x6077, "SOFTWARE_POSITION_LIMIT": 0x607D, "POSITION_ENCODER_RESOLUTION": 0x608F,
+        "GEAR_RATIO": 0x6091, "FEED_CONSTANT": 0x6092, "SUPPORTED_DRIVE_MODES": 0x6502,
+    }
+    # every OD_ entry is addressed through the table, and holds a plain int (as before the table)
+    for entry in c.OBJECTS:
+        assert type(entry.index) is int and entry.index in set(c.Obj), entry
+    assert (c.OD_STATUSWORD.index, c.OD_STATUSWORD.subindex) == (0x6041, 0)
+    assert (c.OD_RPDO1_COB_ID.index, c.OD_RPDO1_COB_ID.subindex) == (0x1400, 1)
+    assert (c.OD_TPDO1_TRANSMISSION_TYPE.index, c.OD_TPDO1_TRANSMISSION_TYPE.subindex) == (0x1800, 2)
+    assert (c.OD_TPDO1_MAPPING_COUNT.index, c.OD_TPDO1_MAPPING_COUNT.subindex) == (0x1A00, 0)
+    assert (c.COMM_PROFILE_FIRST, c.COMM_PROFILE_LAST) == (0x1000, 0x1FFF)
+
+
+def test_pdo_parameter_table_golden() -> None:
+    # CiA 301 PDO communication parameter (0x1400 / 0x1800): sub 1 COB-ID (bit 31 = not valid, bits 0..10
+    # the CAN-ID), sub 2 transmission type, sub 5 event timer; mapping parameter sub 0 = number of entries
+    subs = (c.PDO_COMM_COB_ID, c.PDO_COMM_TRANSMISSION_TYPE, c.PDO_COMM_EVENT_TIMER, c.PDO_MAPPING_COUNT)
+    assert subs == (1, 2, 5, 0)
+    assert (c.PDO_COB_ID_NOT_VALID, c.PDO_COB_ID_MASK, c.PDO_MAX_BITS) == (0x80000000, 0x7FF, 64)
+    # an invalidated RPDO1 COB-ID of node 1 as written over SDO: [23 00 14 01 01 02 00 80]
+    req = c.encode_sdo_download_request(c.Obj.RPDO1_COMM, c.PDO_COMM_COB_ID,
+                                        c.encode_value(c.DataType.UNSIGNED32, c.PDO_COB_ID_NOT_VALID | 0x201))
+    assert req == bytes.fromhex("2300140101020080")
+    assert c.mapping_fields(0x60410010) == (0x6041, 0, 16)
+    assert c.mapping_fields(0x60640020) == (0x6064, 0, 32)
+    for entry in c.OBJECTS:
+        assert c.mapping_fields(entry.mapping_value) == (entry.index, entry.subindex, entry.bit_length)
+
+
+def test_consumer_heartbeat_and_device_type_golden() -> None:
+    # 0x1016:01 = node 0x7F, 200 ms -> 0x007F00C8; SDO write [23 16 10 01 C8 00 7F 00]
+    value = c.consumer_heartbeat_value(0x7F, 200)
+    assert value == 0x007F00C8
+    assert c.encode_sdo_download_request(0x1016, 1, c.encode_value(c.DataType.UNSIGNED32, value)) == bytes.fromhex(
+        "23161001c8007f00")
+    assert c.consumer_heartbeat_fields(value) == (0x7F, 200)
+    assert c.consumer_heartbeat_fields(0x00FF0001) == (0x7F, 1)  # the node id is 7 bits
+    # 0x1000 device type: additional information in bits 16..31, the device profile (402) in bits 0..15
+    assert c.DEVICE_PROFILE_402 == 402
+    assert c.device_profile(0x00020192) == 402 and c.device_profile(0x00000191) == 401
+
+
+def test_controlword_and_statusword_bits_golden() -> None:
+    # CiA 402 controlword bits 0..3, 7, 8
+    assert (c.CW_SWITCH_ON_BIT, c.CW_ENABLE_VOLTAGE_BIT, c.CW_QUICK_STOP_BIT, c.CW_ENABLE_OPERATION_BIT,
+            c.CW_FAULT_RESET_BIT, c.CW_HALT_BIT) == (0x0001, 0x0002, 0x0004, 0x0008, 0x0080, 0x0100)
+    assert (c.SW_READY_TO_SWITCH_ON, c.SW_SWITCHED_ON, c.SW_OPERATION_ENABLED, c.SW_FAULT, c.SW_VOLTAGE_ENABLED,
+            c.SW_QUICK_STOP, c.SW_SWITCH_ON_DISABLED, c.SW_WARNING, c.SW_REMOTE, c.SW_TARGET_REACHED,
+            c.SW_INTERNAL_LIMIT_ACTIVE) == (0x0001, 0x0002, 0x0004, 0x0008, 0x0010, 0x0020, 0x0040, 0x0080, 0x0200,
+                                            0x0400, 0x0800)
+    # statusword state coding: masks xxxx xxxx x0xx 0000 -> 0x4F and x0x0 0000 -> 0x6F; operation enabled
+    # = xxxx xxxx x01x 0111 -> 0x27
+    assert (c.SW_STATE_MASK, c.SW_STATE_MASK_QS, c.SW_STATE_OPERATION_ENABLED) == (0x004F, 0x006F, 0x0027)
+    # the drive's running test on a TPDO1 [37 02 ...] (operation enabled, remote, voltage enabled)
+    sw, _ = c.decode_tpdo1(bytes.fromhex("370200000000"))
+    assert sw & c.SW_STATE_MASK_QS == c.SW_STATE_OPERATION_ENABLED
+    assert c.TRANSITION_FAULT_RESET == 15 and c.QUICK_STOP_OPTIONS_DISABLE == (0, 1, 2, 3)
+
+
+def test_emcy_code_and_error_register_tables_golden() -> None:
+    # CiA 301 table 21 codes; error register 0x1001 bits
+    assert (c.EMCY_ERROR_RESET, c.EMCY_GENERIC, c.EMCY_DEVICE_HARDWARE, c.EMCY_HEARTBEAT_ERROR,
+            c.EMCY_PDO_LENGTH_ERROR, c.EMCY_PDO_LENGTH_EXCEEDED) == (0x0000, 0x1000, 0x5000, 0x8130, 0x8210, 0x8220)
+    assert (c.ERR_REG_GENERIC, c.ERR_REG_CURRENT, c.ERR_REG_VOLTAGE, c.ERR_REG_TEMPERATURE, c.ERR_REG_COMMUNICATION,
+            c.ERR_REG_DEVICE_PROFILE, c.ERR_REG_MANUFACTURER) == (0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x80)
+    # the emulator's heartbeat-consumer fault on the wire: [30 81 11 00 00 00 00 00]
+    assert c.encode_emcy(c.EMCY_HEARTBEAT_ERROR, c.ERR_REG_GENERIC | c.ERR_REG_COMMUNICATION) == bytes.fromhex(
+        "3081110000000000")
+    assert c.encode_emcy(c.EMCY_DEVICE_HARDWARE, c.ERR_REG_GENERIC) == bytes.fromhex("0050010000000000")
+
+
+def test_emcy_text_table() -> None:
+    exact = {0x0000: "error reset or no error", 0x1000: "generic error", 0x2310: "continuous over-current",
+             0x3210: "DC link over-voltage", 0x3220: "DC link under-voltage", 0x4310: "drive over-temperature",
+             0x5530: "EEPROM error", 0x6100: "internal software error", 0x7300: "sensor error",
+             0x7305: "incremental sensor 1 fault", 0x8110: "CAN overrun", 0x8120: "CAN error passive",
+             0x8130: "life guard or heartbeat error", 0x8140: "recovered from bus off", 0x8611: "following error",
+             0x8612: "reference limit", 0xFF00: "device specific"}
+    assert exact == c.EMCY_TEXT
+    assert [c.emcy_text(code) for code in (0x2001, 0x3333, 0x4001, 0x5000, 0x6001, 0x7001, 0x8210, 0x9001, 0xF001,
+                                           0xFF42, 0x0001, 0xA000)] == [
+        "current", "voltage", "temperature", "device hardware", "device software", "additional modules",
+        "monitoring", "external error", "additional functions", "device specific", "unknown error class",
+        "unknown error class"]
+
+
+def test_sdo_request_fields() -> None:
+    # ccs 7 does not exist (CiA 301): [E0 41 60 00 ...] is answered with abort 0x05040001 at 0x6041:00
+    frame = bytes.fromhex("e041600000000000")
+    assert c.sdo_client_command(frame) == c.SDO_CCS_RESERVED == 7
+    assert c.sdo_address(frame) == (0x6041, 0)
+    assert c.sdo_client_command(bytes.fromhex("4041600000000000")) == 2  # upload request
+    assert c.sdo_address(c.encode_sdo_download_request(0x1800, 2, b"\x01")) == (0x1800, 2)
+    with pytest.raises(FrameLengthError):
+        c.sdo_address(frame[:7])

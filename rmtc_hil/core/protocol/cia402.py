@@ -1,7 +1,10 @@
 """CANopen (CiA 301) + CiA 402 drive profile codec: bytes in, values out.
 
 Pure: no python-can, no clocks. This module is the one place where COB-IDs, NMT command
-specifiers, object indices and the PDO layouts of the CiA 402 family live.
+specifiers, object indices (:class:`Obj`), the PDO layouts, controlword and statusword bits, EMCY
+error codes, error-register bits and their texts of the CiA 402 family live: the drive
+(:mod:`rmtc_hil.edge.drives.cia402`) and the emulated drive (:mod:`rmtc_hil.edge.emulator.cia402_node`)
+both name them from here.
 
 Sources: CiA 301 v4.2 (COB-ID predefined connection set §7.3.5, NMT §7.2.8.3.1, heartbeat
 §7.2.8.3.2, EMCY §7.2.7, SYNC §7.2.5, SDO expedited §7.2.4.3) and CiA 402-2 / IEC 61800-7-201
@@ -129,6 +132,55 @@ _BITS: dict[DataType, int] = {
 }
 
 
+class Obj(IntEnum):
+    """Object dictionary indices (CiA 301 communication profile 0x1000..0x1FFF, CiA 402 device
+    profile 0x6000..). The one table of indices: the ``OD_*`` entries below, the drive (master) and
+    the emulated drive all name an object through it."""
+
+    DEVICE_TYPE = 0x1000
+    ERROR_REGISTER = 0x1001
+    COB_ID_SYNC = 0x1005
+    COMM_CYCLE_PERIOD = 0x1006
+    COB_ID_EMCY = 0x1014
+    CONSUMER_HEARTBEAT_TIME = 0x1016
+    PRODUCER_HEARTBEAT_TIME = 0x1017
+    IDENTITY = 0x1018
+    RPDO1_COMM = 0x1400  #: RPDO1 communication parameter (COB-ID, transmission type)
+    RPDO1_MAPPING = 0x1600
+    TPDO1_COMM = 0x1800  #: TPDO1 communication parameter (COB-ID, transmission type, event timer)
+    TPDO1_MAPPING = 0x1A00
+    CONTROLWORD = 0x6040
+    STATUSWORD = 0x6041
+    QUICK_STOP_OPTION_CODE = 0x605A
+    MODES_OF_OPERATION = 0x6060
+    MODES_OF_OPERATION_DISPLAY = 0x6061
+    POSITION_ACTUAL = 0x6064
+    VELOCITY_ACTUAL = 0x606C
+    TARGET_TORQUE = 0x6071
+    MAX_TORQUE = 0x6072
+    MOTOR_RATED_TORQUE = 0x6076
+    TORQUE_ACTUAL = 0x6077
+    SOFTWARE_POSITION_LIMIT = 0x607D
+    POSITION_ENCODER_RESOLUTION = 0x608F
+    GEAR_RATIO = 0x6091
+    FEED_CONSTANT = 0x6092
+    SUPPORTED_DRIVE_MODES = 0x6502
+
+
+#: the communication profile area (CiA 301): what NMT reset communication restores
+COMM_PROFILE_FIRST = 0x1000
+COMM_PROFILE_LAST = 0x1FFF
+
+#: sub-indices of a PDO communication parameter (0x1400 / 0x1800 + n) and of a PDO mapping (0x1600 / 0x1A00 + n)
+PDO_COMM_COB_ID = 1
+PDO_COMM_TRANSMISSION_TYPE = 2
+PDO_COMM_EVENT_TIMER = 5
+PDO_MAPPING_COUNT = 0  #: number of mapped objects; the entries follow at 1..count
+PDO_COB_ID_NOT_VALID = 0x80000000  #: bit 31 of a PDO COB-ID: the PDO does not exist / is not valid
+PDO_COB_ID_MASK = 0x7FF  #: bits 0..10 of a PDO COB-ID: the 11-bit CAN identifier
+PDO_MAX_BITS = 64  #: a PDO maps at most the 8 data bytes of one CAN frame
+
+
 @dataclass(frozen=True, slots=True)
 class ObjectEntry:
     """One object dictionary entry (index, subindex, data type)."""
@@ -148,50 +200,73 @@ class ObjectEntry:
         return (self.index << 16) | (self.subindex << 8) | self.bit_length
 
 
-def _o(index: int, sub: int, dt: DataType, name: str) -> ObjectEntry:
-    return ObjectEntry(index, sub, dt, name)
+def mapping_fields(value: int) -> tuple[int, int, int]:
+    """(index, subindex, bit length) of a PDO mapping entry: the inverse of :attr:`ObjectEntry.mapping_value`."""
+    return value >> 16, (value >> 8) & 0xFF, value & 0xFF
+
+
+def consumer_heartbeat_value(node_id: int, time_ms: int) -> int:
+    """The 0x1016 consumer heartbeat entry: the watched node in bits 16..23, its time [ms] in bits 0..15."""
+    return (node_id << 16) | time_ms
+
+
+def consumer_heartbeat_fields(value: int) -> tuple[int, int]:
+    """(watched node id, time ms) of a 0x1016 consumer heartbeat entry."""
+    return (value >> 16) & 0x7F, value & 0xFFFF
+
+
+DEVICE_PROFILE_402 = 402  #: the device profile number in the low 16 bits of 0x1000 (device type)
+
+
+def device_profile(device_type: int) -> int:
+    """The device profile number of a 0x1000 device type value (its low 16 bits)."""
+    return device_type & 0xFFFF
+
+
+def _o(index: Obj, sub: int, dt: DataType, name: str) -> ObjectEntry:
+    return ObjectEntry(int(index), sub, dt, name)
 
 
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
 I8, I16, I32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
 
-OD_DEVICE_TYPE = _o(0x1000, 0, U32, "Device type")
-OD_ERROR_REGISTER = _o(0x1001, 0, U8, "Error register")
-OD_COB_ID_SYNC = _o(0x1005, 0, U32, "COB-ID SYNC")
-OD_COMM_CYCLE_PERIOD = _o(0x1006, 0, U32, "Communication cycle period")  # µs
-OD_COB_ID_EMCY = _o(0x1014, 0, U32, "COB-ID EMCY")
-OD_CONSUMER_HEARTBEAT_TIME_1 = _o(0x1016, 1, U32, "Consumer heartbeat time 1")  # node<<16 | ms
-OD_PRODUCER_HEARTBEAT_TIME = _o(0x1017, 0, U16, "Producer heartbeat time")  # ms
-OD_IDENTITY_VENDOR_ID = _o(0x1018, 1, U32, "Vendor-ID")
-OD_IDENTITY_PRODUCT_CODE = _o(0x1018, 2, U32, "Product code")
-OD_IDENTITY_REVISION = _o(0x1018, 3, U32, "Revision number")
-OD_IDENTITY_SERIAL = _o(0x1018, 4, U32, "Serial number")
-OD_RPDO1_COB_ID = _o(0x1400, 1, U32, "RPDO1 COB-ID")
-OD_RPDO1_TRANSMISSION_TYPE = _o(0x1400, 2, U8, "RPDO1 transmission type")
-OD_RPDO1_MAPPING_COUNT = _o(0x1600, 0, U8, "RPDO1 number of mapped objects")
-OD_TPDO1_COB_ID = _o(0x1800, 1, U32, "TPDO1 COB-ID")
-OD_TPDO1_TRANSMISSION_TYPE = _o(0x1800, 2, U8, "TPDO1 transmission type")
-OD_TPDO1_MAPPING_COUNT = _o(0x1A00, 0, U8, "TPDO1 number of mapped objects")
-OD_CONTROLWORD = _o(0x6040, 0, U16, "Controlword")
-OD_STATUSWORD = _o(0x6041, 0, U16, "Statusword")
-OD_QUICK_STOP_OPTION_CODE = _o(0x605A, 0, I16, "Quick stop option code")
-OD_MODES_OF_OPERATION = _o(0x6060, 0, I8, "Modes of operation")
-OD_MODES_OF_OPERATION_DISPLAY = _o(0x6061, 0, I8, "Modes of operation display")
-OD_POSITION_ACTUAL = _o(0x6064, 0, I32, "Position actual value")  # counts
-OD_VELOCITY_ACTUAL = _o(0x606C, 0, I32, "Velocity actual value")  # counts/s
-OD_TARGET_TORQUE = _o(0x6071, 0, I16, "Target torque")  # per mille of 0x6076
-OD_MAX_TORQUE = _o(0x6072, 0, U16, "Max torque")  # per mille of 0x6076
-OD_MOTOR_RATED_TORQUE = _o(0x6076, 0, U32, "Motor rated torque")  # mN·m
-OD_TORQUE_ACTUAL = _o(0x6077, 0, I16, "Torque actual value")  # per mille
-OD_SOFTWARE_POSITION_LIMIT_MIN = _o(0x607D, 1, I32, "Min position limit")  # counts
-OD_SOFTWARE_POSITION_LIMIT_MAX = _o(0x607D, 2, I32, "Max position limit")  # counts
-OD_POSITION_ENCODER_RESOLUTION_INCREMENTS = _o(0x608F, 1, U32, "Encoder increments")
-OD_POSITION_ENCODER_RESOLUTION_REVOLUTIONS = _o(0x608F, 2, U32, "Motor revolutions")
-OD_GEAR_RATIO_MOTOR_REVS = _o(0x6091, 1, U32, "Motor revolutions")
-OD_GEAR_RATIO_SHAFT_REVS = _o(0x6091, 2, U32, "Shaft revolutions")
-OD_FEED_CONSTANT_FEED = _o(0x6092, 1, U32, "Feed")
-OD_FEED_CONSTANT_SHAFT_REVS = _o(0x6092, 2, U32, "Shaft revolutions")
-OD_SUPPORTED_DRIVE_MODES = _o(0x6502, 0, U32, "Supported drive modes")
+OD_DEVICE_TYPE = _o(Obj.DEVICE_TYPE, 0, U32, "Device type")
+OD_ERROR_REGISTER = _o(Obj.ERROR_REGISTER, 0, U8, "Error register")
+OD_COB_ID_SYNC = _o(Obj.COB_ID_SYNC, 0, U32, "COB-ID SYNC")
+OD_COMM_CYCLE_PERIOD = _o(Obj.COMM_CYCLE_PERIOD, 0, U32, "Communication cycle period")  # µs
+OD_COB_ID_EMCY = _o(Obj.COB_ID_EMCY, 0, U32, "COB-ID EMCY")
+OD_CONSUMER_HEARTBEAT_TIME_1 = _o(Obj.CONSUMER_HEARTBEAT_TIME, 1, U32, "Consumer heartbeat time 1")  # node<<16 | ms
+OD_PRODUCER_HEARTBEAT_TIME = _o(Obj.PRODUCER_HEARTBEAT_TIME, 0, U16, "Producer heartbeat time")  # ms
+OD_IDENTITY_VENDOR_ID = _o(Obj.IDENTITY, 1, U32, "Vendor-ID")
+OD_IDENTITY_PRODUCT_CODE = _o(Obj.IDENTITY, 2, U32, "Product code")
+OD_IDENTITY_REVISION = _o(Obj.IDENTITY, 3, U32, "Revision number")
+OD_IDENTITY_SERIAL = _o(Obj.IDENTITY, 4, U32, "Serial number")
+OD_RPDO1_COB_ID = _o(Obj.RPDO1_COMM, PDO_COMM_COB_ID, U32, "RPDO1 COB-ID")
+OD_RPDO1_TRANSMISSION_TYPE = _o(Obj.RPDO1_COMM, PDO_COMM_TRANSMISSION_TYPE, U8, "RPDO1 transmission type")
+OD_RPDO1_MAPPING_COUNT = _o(Obj.RPDO1_MAPPING, PDO_MAPPING_COUNT, U8, "RPDO1 number of mapped objects")
+OD_TPDO1_COB_ID = _o(Obj.TPDO1_COMM, PDO_COMM_COB_ID, U32, "TPDO1 COB-ID")
+OD_TPDO1_TRANSMISSION_TYPE = _o(Obj.TPDO1_COMM, PDO_COMM_TRANSMISSION_TYPE, U8, "TPDO1 transmission type")
+OD_TPDO1_MAPPING_COUNT = _o(Obj.TPDO1_MAPPING, PDO_MAPPING_COUNT, U8, "TPDO1 number of mapped objects")
+OD_CONTROLWORD = _o(Obj.CONTROLWORD, 0, U16, "Controlword")
+OD_STATUSWORD = _o(Obj.STATUSWORD, 0, U16, "Statusword")
+OD_QUICK_STOP_OPTION_CODE = _o(Obj.QUICK_STOP_OPTION_CODE, 0, I16, "Quick stop option code")
+OD_MODES_OF_OPERATION = _o(Obj.MODES_OF_OPERATION, 0, I8, "Modes of operation")
+OD_MODES_OF_OPERATION_DISPLAY = _o(Obj.MODES_OF_OPERATION_DISPLAY, 0, I8, "Modes of operation display")
+OD_POSITION_ACTUAL = _o(Obj.POSITION_ACTUAL, 0, I32, "Position actual value")  # counts
+OD_VELOCITY_ACTUAL = _o(Obj.VELOCITY_ACTUAL, 0, I32, "Velocity actual value")  # counts/s
+OD_TARGET_TORQUE = _o(Obj.TARGET_TORQUE, 0, I16, "Target torque")  # per mille of 0x6076
+OD_MAX_TORQUE = _o(Obj.MAX_TORQUE, 0, U16, "Max torque")  # per mille of 0x6076
+OD_MOTOR_RATED_TORQUE = _o(Obj.MOTOR_RATED_TORQUE, 0, U32, "Motor rated torque")  # mN·m
+OD_TORQUE_ACTUAL = _o(Obj.TORQUE_ACTUAL, 0, I16, "Torque actual value")  # per mille
+OD_SOFTWARE_POSITION_LIMIT_MIN = _o(Obj.SOFTWARE_POSITION_LIMIT, 1, I32, "Min position limit")  # counts
+OD_SOFTWARE_POSITION_LIMIT_MAX = _o(Obj.SOFTWARE_POSITION_LIMIT, 2, I32, "Max position limit")  # counts
+OD_POSITION_ENCODER_RESOLUTION_INCREMENTS = _o(Obj.POSITION_ENCODER_RESOLUTION, 1, U32, "Encoder increments")
+OD_POSITION_ENCODER_RESOLUTION_REVOLUTIONS = _o(Obj.POSITION_ENCODER_RESOLUTION, 2, U32, "Motor revolutions")
+OD_GEAR_RATIO_MOTOR_REVS = _o(Obj.GEAR_RATIO, 1, U32, "Motor revolutions")
+OD_GEAR_RATIO_SHAFT_REVS = _o(Obj.GEAR_RATIO, 2, U32, "Shaft revolutions")
+OD_FEED_CONSTANT_FEED = _o(Obj.FEED_CONSTANT, 1, U32, "Feed")
+OD_FEED_CONSTANT_SHAFT_REVS = _o(Obj.FEED_CONSTANT, 2, U32, "Shaft revolutions")
+OD_SUPPORTED_DRIVE_MODES = _o(Obj.SUPPORTED_DRIVE_MODES, 0, U32, "Supported drive modes")
 
 #: every object the codec names, for the EDS cross-check
 OBJECTS: tuple[ObjectEntry, ...] = tuple(v for k, v in dict(globals()).items() if k.startswith("OD_"))
@@ -258,6 +333,11 @@ class Controlword(IntEnum):
     FAULT_RESET = 0x0080
 
 
+# controlword bits (CiA 402 device control)
+CW_SWITCH_ON_BIT = 0x0001
+CW_ENABLE_VOLTAGE_BIT = 0x0002
+CW_QUICK_STOP_BIT = 0x0004  # active low: 0 = quick stop
+CW_ENABLE_OPERATION_BIT = 0x0008
 CW_FAULT_RESET_BIT = 0x0080
 CW_HALT_BIT = 0x0100
 
@@ -288,16 +368,22 @@ SW_REMOTE = 0x0200
 SW_TARGET_REACHED = 0x0400
 SW_INTERNAL_LIMIT_ACTIVE = 0x0800
 
+#: the two masks of the statusword state coding: bits 0..3 and 6, and the same with quick stop (bit 5)
+SW_STATE_MASK = 0x004F
+SW_STATE_MASK_QS = 0x006F
+#: OPERATION_ENABLED's coding under SW_STATE_MASK_QS (the drive's "running" test on every TPDO)
+SW_STATE_OPERATION_ENABLED = 0x0027
+
 #: (mask, value, state), tried in order (CiA 402 statusword state coding)
 _SW_PATTERNS: tuple[tuple[int, int, Cia402State], ...] = (
-    (0x4F, 0x00, Cia402State.NOT_READY_TO_SWITCH_ON),
-    (0x4F, 0x40, Cia402State.SWITCH_ON_DISABLED),
-    (0x6F, 0x21, Cia402State.READY_TO_SWITCH_ON),
-    (0x6F, 0x23, Cia402State.SWITCHED_ON),
-    (0x6F, 0x27, Cia402State.OPERATION_ENABLED),
-    (0x6F, 0x07, Cia402State.QUICK_STOP_ACTIVE),
-    (0x4F, 0x0F, Cia402State.FAULT_REACTION_ACTIVE),
-    (0x4F, 0x08, Cia402State.FAULT),
+    (SW_STATE_MASK, 0x00, Cia402State.NOT_READY_TO_SWITCH_ON),
+    (SW_STATE_MASK, 0x40, Cia402State.SWITCH_ON_DISABLED),
+    (SW_STATE_MASK_QS, 0x21, Cia402State.READY_TO_SWITCH_ON),
+    (SW_STATE_MASK_QS, 0x23, Cia402State.SWITCHED_ON),
+    (SW_STATE_MASK_QS, SW_STATE_OPERATION_ENABLED, Cia402State.OPERATION_ENABLED),
+    (SW_STATE_MASK_QS, 0x07, Cia402State.QUICK_STOP_ACTIVE),
+    (SW_STATE_MASK, 0x0F, Cia402State.FAULT_REACTION_ACTIVE),
+    (SW_STATE_MASK, 0x08, Cia402State.FAULT),
 )
 
 #: the bits an emulated drive sets for each state (pattern value; quick-stop bit 5 set where
@@ -307,7 +393,7 @@ _SW_ENCODE: dict[Cia402State, int] = {
     Cia402State.SWITCH_ON_DISABLED: 0x0040,
     Cia402State.READY_TO_SWITCH_ON: 0x0021 | SW_VOLTAGE_ENABLED,
     Cia402State.SWITCHED_ON: 0x0023 | SW_VOLTAGE_ENABLED,
-    Cia402State.OPERATION_ENABLED: 0x0027 | SW_VOLTAGE_ENABLED,
+    Cia402State.OPERATION_ENABLED: SW_STATE_OPERATION_ENABLED | SW_VOLTAGE_ENABLED,
     Cia402State.QUICK_STOP_ACTIVE: 0x0007 | SW_VOLTAGE_ENABLED,
     Cia402State.FAULT_REACTION_ACTIVE: 0x000F | SW_VOLTAGE_ENABLED,
     Cia402State.FAULT: 0x0008,
@@ -355,15 +441,15 @@ def command_from_controlword(controlword: int) -> Controlword:
     :func:`is_fault_reset_edge`); else bit 1 clear -> DISABLE_VOLTAGE; bit 2 clear -> QUICK_STOP;
     bit 0 clear -> SHUTDOWN; bit 3 clear -> SWITCH_ON (= DISABLE_OPERATION); else ENABLE_OPERATION.
     """
-    if controlword & 0x0080:
+    if controlword & CW_FAULT_RESET_BIT:
         return Controlword.FAULT_RESET
-    if not controlword & 0x0002:
+    if not controlword & CW_ENABLE_VOLTAGE_BIT:
         return Controlword.DISABLE_VOLTAGE
-    if not controlword & 0x0004:
+    if not controlword & CW_QUICK_STOP_BIT:
         return Controlword.QUICK_STOP
-    if not controlword & 0x0001:
+    if not controlword & CW_SWITCH_ON_BIT:
         return Controlword.SHUTDOWN
-    if not controlword & 0x0008:
+    if not controlword & CW_ENABLE_OPERATION_BIT:
         return Controlword.SWITCH_ON
     return Controlword.ENABLE_OPERATION
 
@@ -422,6 +508,9 @@ DRIVE_TRANSITIONS: dict[tuple[Cia402State, Controlword], tuple[Cia402State, int]
 del S, C
 
 
+TRANSITION_FAULT_RESET = 15  #: FAULT -> SWITCH_ON_DISABLED on a fault-reset edge
+
+
 def drive_transition(
     state: Cia402State, controlword: int, previous_controlword: int = 0
 ) -> tuple[Cia402State, int | None]:
@@ -434,7 +523,7 @@ def drive_transition(
     """
     if state is Cia402State.FAULT:
         if is_fault_reset_edge(previous_controlword, controlword):
-            return Cia402State.SWITCH_ON_DISABLED, 15
+            return Cia402State.SWITCH_ON_DISABLED, TRANSITION_FAULT_RESET
         return state, None
     command = command_from_controlword(controlword)
     hit = DRIVE_TRANSITIONS.get((state, command))
@@ -442,6 +531,10 @@ def drive_transition(
         return state, None
     return hit
 
+
+#: quick stop option codes (0x605A) after which the drive passes from QUICK STOP ACTIVE to SWITCH ON
+#: DISABLED by itself once stopped (transition 12); with 5..8 it stays in QUICK STOP ACTIVE
+QUICK_STOP_OPTIONS_DISABLE = (0, 1, 2, 3)
 
 #: internal-event transitions an emulator applies itself: number -> (from, to); 13 is from any state
 AUTOMATIC_TRANSITIONS: dict[int, tuple[Cia402State | None, Cia402State]] = {
@@ -586,6 +679,69 @@ def decode_emcy(data: bytes | bytearray | memoryview) -> Emcy:
     return Emcy(code, reg, mfr)
 
 
+#: EMCY error codes (CiA 301 §7.2.7.1 table 21, CiA 402) that the drives and the emulator send or expect
+EMCY_ERROR_RESET = 0x0000  #: error reset or no error
+EMCY_GENERIC = 0x1000
+EMCY_DEVICE_HARDWARE = 0x5000
+EMCY_HEARTBEAT_ERROR = 0x8130  #: "life guard error or heartbeat error"
+EMCY_PDO_LENGTH_ERROR = 0x8210  #: PDO not processed due to length error (too short)
+EMCY_PDO_LENGTH_EXCEEDED = 0x8220  #: PDO length exceeded (too long)
+
+#: error register 0x1001 bits (CiA 301); bit 6 is reserved
+ERR_REG_GENERIC = 0x01
+ERR_REG_CURRENT = 0x02
+ERR_REG_VOLTAGE = 0x04
+ERR_REG_TEMPERATURE = 0x08
+ERR_REG_COMMUNICATION = 0x10
+ERR_REG_DEVICE_PROFILE = 0x20
+ERR_REG_MANUFACTURER = 0x80
+
+#: EMCY error code text: exact codes (CiA 301 table 21 and the CiA 402 codes we expect) ...
+EMCY_TEXT: dict[int, str] = {
+    0x0000: "error reset or no error",
+    0x1000: "generic error",
+    0x2310: "continuous over-current",
+    0x3210: "DC link over-voltage",
+    0x3220: "DC link under-voltage",
+    0x4310: "drive over-temperature",
+    0x5530: "EEPROM error",
+    0x6100: "internal software error",
+    0x7300: "sensor error",
+    0x7305: "incremental sensor 1 fault",
+    0x8110: "CAN overrun",
+    0x8120: "CAN error passive",
+    0x8130: "life guard or heartbeat error",
+    0x8140: "recovered from bus off",
+    0x8611: "following error",
+    0x8612: "reference limit",
+    0xFF00: "device specific",
+}
+#: ... and, for any other code, its class: (mask, value, text), tried in order
+EMCY_CLASS_TEXT: tuple[tuple[int, int, str], ...] = (
+    (0xF000, 0x2000, "current"),
+    (0xF000, 0x3000, "voltage"),
+    (0xF000, 0x4000, "temperature"),
+    (0xF000, 0x5000, "device hardware"),
+    (0xF000, 0x6000, "device software"),
+    (0xF000, 0x7000, "additional modules"),
+    (0xF000, 0x8000, "monitoring"),
+    (0xF000, 0x9000, "external error"),
+    (0xFF00, 0xF000, "additional functions"),
+    (0xFF00, 0xFF00, "device specific"),
+)
+
+
+def emcy_text(error_code: int) -> str:
+    """Human text of an EMCY error code (exact code, else its CiA 301 class)."""
+    exact = EMCY_TEXT.get(error_code)
+    if exact is not None:
+        return exact
+    for mask, value, text in EMCY_CLASS_TEXT:
+        if error_code & mask == value:
+            return text
+    return "unknown error class"
+
+
 # ---------------------------------------------------------------------------------------------
 # PDOs (the cyclic path)
 # ---------------------------------------------------------------------------------------------
@@ -676,9 +832,7 @@ SDO_ABORT_COMMAND = 0x05040001
 SDO_ABORT_UNSUPPORTED_ACCESS = 0x06010000  #: e.g. a PDO mapping changed while the PDO is valid (CiA 301)
 SDO_ABORT_NOT_MAPPABLE = 0x06040041  #: object cannot be mapped to the PDO
 SDO_ABORT_PDO_LENGTH = 0x06040042  #: number and length of the objects to be mapped would exceed the PDO
-#: EMCY error codes for a received PDO of the wrong length (CiA 301, table 21)
-EMCY_PDO_LENGTH_ERROR = 0x8210  #: PDO not processed due to length error (too short)
-EMCY_PDO_LENGTH_EXCEEDED = 0x8220  #: PDO length exceeded (too long)
+SDO_CCS_RESERVED = 7  #: client command specifier 7 (byte 0 bits 5..7) does not exist: abort SDO_ABORT_COMMAND
 
 
 @dataclass(frozen=True, slots=True)
@@ -731,6 +885,18 @@ def _expedited_payload(cmd: int, rest: bytes) -> bytes:
     if cmd & 0x03 != 0x03:
         raise ProtocolError("SDO: only expedited transfers with size indicated are supported")
     return rest[: 4 - ((cmd >> 2) & 0x03)]
+
+
+def sdo_client_command(data: bytes | bytearray | memoryview) -> int:
+    """The client command specifier of an SDO request (bits 5..7 of byte 0)."""
+    return data[0] >> 5
+
+
+def sdo_address(data: bytes | bytearray | memoryview) -> tuple[int, int]:
+    """(index, subindex) of an 8-byte SDO frame, whatever its command byte (to address an abort)."""
+    _need_len(data, SDO_DLC, "SDO")
+    _cmd, index, sub = _SDO_HEAD.unpack_from(data)
+    return index, sub
 
 
 def decode_sdo_request(data: bytes | bytearray | memoryview) -> SdoMessage:

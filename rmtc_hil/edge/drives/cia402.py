@@ -44,59 +44,14 @@ import can
 import canopen
 
 from rmtc_hil.core.protocol import cia402 as co
+from rmtc_hil.core.protocol.cia402 import DEVICE_PROFILE_402, emcy_text
 from rmtc_hil.core.protocol.scaling import DRIVERS_DIR, AxisScaling
 from rmtc_hil.edge.drives.base import DriveState, Feedback
 from rmtc_hil.edge.transport import CanTransport
 from rmtc_hil.errors import BusError, DriveError, DriveFault, ProtocolError, RmtcError, TimeoutError_
 
 DEFAULT_EDS = DRIVERS_DIR / "cia402" / "rmtc_cst_drive.eds"
-DEVICE_PROFILE_402 = 402
 _ENABLE_STEP_S = 0.005  #: enable/clear_fault: one SYNC + wait for the TPDO at most this long
-
-# ---- EMCY error code text (CiA 301 Table 21 classes + the CiA 402 codes we expect) -------------
-_EMCY_EXACT: dict[int, str] = {
-    0x0000: "error reset or no error",
-    0x1000: "generic error",
-    0x2310: "continuous over-current",
-    0x3210: "DC link over-voltage",
-    0x3220: "DC link under-voltage",
-    0x4310: "drive over-temperature",
-    0x5530: "EEPROM error",
-    0x6100: "internal software error",
-    0x7300: "sensor error",
-    0x7305: "incremental sensor 1 fault",
-    0x8110: "CAN overrun",
-    0x8120: "CAN error passive",
-    0x8130: "life guard or heartbeat error",
-    0x8140: "recovered from bus off",
-    0x8611: "following error",
-    0x8612: "reference limit",
-    0xFF00: "device specific",
-}
-_EMCY_CLASS: tuple[tuple[int, int, str], ...] = (
-    (0xF000, 0x2000, "current"),
-    (0xF000, 0x3000, "voltage"),
-    (0xF000, 0x4000, "temperature"),
-    (0xF000, 0x5000, "device hardware"),
-    (0xF000, 0x6000, "device software"),
-    (0xF000, 0x7000, "additional modules"),
-    (0xF000, 0x8000, "monitoring"),
-    (0xF000, 0x9000, "external error"),
-    (0xFF00, 0xF000, "additional functions"),
-    (0xFF00, 0xFF00, "device specific"),
-)
-
-
-def emcy_text(error_code: int) -> str:
-    """Human text of an EMCY error code (exact code, else its CiA 301 class)."""
-    exact = _EMCY_EXACT.get(error_code)
-    if exact is not None:
-        return exact
-    for mask, value, text in _EMCY_CLASS:
-        if error_code & mask == value:
-            return text
-    return "unknown error class"
-
 
 @dataclass(frozen=True)
 class Cia402Options:
@@ -310,7 +265,7 @@ class Cia402Drive:
             if sw & co.SW_FAULT:
                 if self._state is not DriveState.FAULT:
                     self._latch_fault(f"statusword fault bit set (0x{sw:04X}){self._emcy_suffix()}")
-            elif self._state is DriveState.ENABLED and sw & 0x6F != 0x27:
+            elif self._state is DriveState.ENABLED and sw & co.SW_STATE_MASK_QS != co.SW_STATE_OPERATION_ENABLED:
                 self._latch_fault(f"drive left OPERATION_ENABLED: {self._sw_name(sw)} (statusword 0x{sw:04X})")
         elif arbitration_id == self.heartbeat_cob:
             nmt = co.decode_heartbeat(data)
@@ -374,7 +329,7 @@ class Cia402Drive:
         try:
             node.nmt.send_command(int(co.NmtCommand.ENTER_PRE_OPERATIONAL))
             device_type = int(self._sdo_read(node, co.OD_DEVICE_TYPE))
-            if device_type & 0xFFFF != DEVICE_PROFILE_402:
+            if co.device_profile(device_type) != DEVICE_PROFILE_402:
                 raise DriveError(
                     f"{self.name}: node {self.node_id} device type 0x{device_type:08X} is not a CiA 402 drive"
                 )
@@ -396,8 +351,8 @@ class Cia402Drive:
             self._sdo_write(node, co.OD_PRODUCER_HEARTBEAT_TIME, _ms(o.heartbeat_period_s))
             self._sdo_write(node, co.OD_COB_ID_SYNC, co.COB_SYNC)  # bit 30 clear: SYNC consumer
             self._sdo_write(node, co.OD_COMM_CYCLE_PERIOD, round(o.cycle_period_s * 1e6))
-            self._map_pdo(node, 0x1400, 0x1600, self.rpdo1_cob, co.RPDO1_MAPPING)
-            self._map_pdo(node, 0x1800, 0x1A00, self.tpdo1_cob, co.TPDO1_MAPPING)
+            self._map_pdo(node, co.Obj.RPDO1_COMM, co.Obj.RPDO1_MAPPING, self.rpdo1_cob, co.RPDO1_MAPPING)
+            self._map_pdo(node, co.Obj.TPDO1_COMM, co.Obj.TPDO1_MAPPING, self.tpdo1_cob, co.TPDO1_MAPPING)
             self._sdo_write(node, co.OD_MODES_OF_OPERATION, int(co.ModeOfOperation.CYCLIC_SYNC_TORQUE))
             mode = int(self._sdo_read(node, co.OD_MODES_OF_OPERATION_DISPLAY))
             if mode != co.ModeOfOperation.CYCLIC_SYNC_TORQUE:
@@ -407,7 +362,7 @@ class Cia402Drive:
                 lo, hi = (self.scaling.counts_from_position_m(x) for x in o.software_limits_m)
                 self._sdo_write(node, co.OD_SOFTWARE_POSITION_LIMIT_MIN, lo)
                 self._sdo_write(node, co.OD_SOFTWARE_POSITION_LIMIT_MAX, hi)
-            consumer = (self.master.node_id << 16) | _ms(o.master_heartbeat_timeout_s)
+            consumer = co.consumer_heartbeat_value(self.master.node_id, _ms(o.master_heartbeat_timeout_s))
             self._sdo_write(node, co.OD_CONSUMER_HEARTBEAT_TIME_1, consumer)
             node.nmt.send_command(int(co.NmtCommand.START_REMOTE_NODE))
             self._wait_operational(node, o.configure_timeout_s)
@@ -435,15 +390,15 @@ class Cia402Drive:
     def _map_pdo(
         self,
         node: canopen.RemoteNode,
-        comm_index: int,
-        map_index: int,
+        comm_index: co.Obj,
+        map_index: co.Obj,
         cob: int,
         layout: tuple[co.ObjectEntry, ...],
     ) -> None:
         expected = [e.mapping_value for e in layout]
         od: Any = node.object_dictionary
         try:
-            n_eds = int(od[map_index][0].default)
+            n_eds = int(od[map_index][co.PDO_MAPPING_COUNT].default)
             eds_map = [int(od[map_index][i + 1].default) for i in range(n_eds)]
         except (KeyError, TypeError, ValueError) as exc:
             raise DriveError(f"{self.options.eds_path}: PDO mapping 0x{map_index:04X} unreadable: {exc}") from None
@@ -453,13 +408,14 @@ class Cia402Drive:
                 f"layout is {[hex(v) for v in expected]}"
             )
         u32, u8 = co.DataType.UNSIGNED32, co.DataType.UNSIGNED8
-        self._sdo_raw_write(node, comm_index, 1, u32, 0x80000000 | cob)  # invalidate while mapping
-        self._sdo_raw_write(node, map_index, 0, u8, 0)
+        cob_id, count = co.PDO_COMM_COB_ID, co.PDO_MAPPING_COUNT
+        self._sdo_raw_write(node, comm_index, cob_id, u32, co.PDO_COB_ID_NOT_VALID | cob)  # invalidate while mapping
+        self._sdo_raw_write(node, map_index, count, u8, 0)
         for i, value in enumerate(eds_map, start=1):
             self._sdo_raw_write(node, map_index, i, u32, value)
-        self._sdo_raw_write(node, map_index, 0, u8, len(eds_map))
-        self._sdo_raw_write(node, comm_index, 2, u8, co.PDO_TRANSMISSION_SYNC_EVERY)
-        self._sdo_raw_write(node, comm_index, 1, u32, cob)
+        self._sdo_raw_write(node, map_index, count, u8, len(eds_map))
+        self._sdo_raw_write(node, comm_index, co.PDO_COMM_TRANSMISSION_TYPE, u8, co.PDO_TRANSMISSION_SYNC_EVERY)
+        self._sdo_raw_write(node, comm_index, cob_id, u32, cob)
 
     def _sdo_write(self, node: canopen.RemoteNode, entry: co.ObjectEntry, value: int) -> None:
         self._sdo_raw_write(node, entry.index, entry.subindex, entry.data_type, value, entry.name)

@@ -11,13 +11,13 @@ Public API::
 """
 
 from rmtc_hil.config.emulator import ClockMode, EmulatorConfig, FaultKind, FaultSpec, load_emulator_config
-from rmtc_hil.edge.emulator.cia402_node import (
+from rmtc_hil.core.protocol.cia402 import (  # the EMCY codes a fault injection uses, named in the protocol module
     EMCY_DEVICE_HARDWARE,
     EMCY_HEARTBEAT_ERROR,
     ERR_REG_COMMUNICATION,
     ERR_REG_GENERIC,
-    EmulatedCia402Drive,
 )
+from rmtc_hil.edge.emulator.cia402_node import EmulatedCia402Drive
 from rmtc_hil.edge.emulator.emulator import Emulator, open_bus
 from rmtc_hil.edge.emulator.faults import FaultInjector
 from rmtc_hil.edge.emulator.odrive_axis import EmulatedOdriveAxis, OdriveError

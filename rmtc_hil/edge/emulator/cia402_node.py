@@ -58,20 +58,17 @@ from rmtc_hil.errors import ProtocolError
 
 DEFAULT_EDS = DRIVERS_DIR / "cia402" / "rmtc_cst_drive.eds"
 
-# CiA 301 §7.2.7.1 emergency error codes and error register (0x1001) bits used by the emulator
-EMCY_ERROR_RESET = 0x0000
-EMCY_GENERIC = 0x1000
-EMCY_DEVICE_HARDWARE = 0x5000
-EMCY_HEARTBEAT_ERROR = 0x8130  #: "life guard error or heartbeat error"
-ERR_REG_GENERIC = 0x01
-ERR_REG_COMMUNICATION = 0x10
-
 #: modes (0x6060) that produce motion
 _MOTION_MODES = (int(co.ModeOfOperation.CYCLIC_SYNC_TORQUE),)
-#: quick stop option codes (0x605A) after which the drive leaves QUICK STOP ACTIVE by itself
-_QS_AUTO_DISABLE = (0, 1, 2, 3)
-_PDO_NOT_VALID = 0x80000000
-_COB_MASK = 0x7FF
+_Obj = co.Obj
+#: objects written over SDO that change the application's settings / the heartbeat set-up
+_APP_CONFIG_OBJECTS = (_Obj.MAX_TORQUE, _Obj.MOTOR_RATED_TORQUE, _Obj.SOFTWARE_POSITION_LIMIT,
+                       _Obj.QUICK_STOP_OPTION_CODE)
+_HEARTBEAT_OBJECTS = (_Obj.CONSUMER_HEARTBEAT_TIME, _Obj.PRODUCER_HEARTBEAT_TIME)
+_PDO_OBJECTS = (_Obj.RPDO1_COMM, _Obj.RPDO1_MAPPING, _Obj.TPDO1_COMM, _Obj.TPDO1_MAPPING)
+#: live values the drive reports: an SDO write to them is refused (read only)
+_READ_ONLY_OBJECTS = (_Obj.STATUSWORD, _Obj.POSITION_ACTUAL, _Obj.VELOCITY_ACTUAL, _Obj.MODES_OF_OPERATION_DISPLAY,
+                      _Obj.TORQUE_ACTUAL)
 
 _DEFAULT_TPDO = tuple((o.index, o.subindex, o.bit_length) for o in co.TPDO1_MAPPING)
 _DEFAULT_RPDO = tuple((o.index, o.subindex, o.bit_length) for o in co.RPDO1_MAPPING)
@@ -113,7 +110,7 @@ def _pdo_map_struct(entries: tuple[tuple[int, int, int], ...], od: Any) -> tuple
             raise SdoAbortedError(co.SDO_ABORT_LENGTH)
         variables.append(obj)
         nbits += bits
-    if nbits > 64 or nbits % 8:
+    if nbits > co.PDO_MAX_BITS or nbits % 8:
         raise SdoAbortedError(co.SDO_ABORT_PDO_LENGTH)
     return variables, nbits // 8
 
@@ -185,7 +182,7 @@ class EmulatedCia402Drive:
         self._reset_communication()
 
     def _reset_communication(self) -> None:
-        for idx in [k for k in self.local.data_store if 0x1000 <= k <= 0x1FFF]:
+        for idx in [k for k in self.local.data_store if co.COMM_PROFILE_FIRST <= k <= co.COMM_PROFILE_LAST]:
             del self.local.data_store[idx]
         self._load_comm_defaults()
         self.nmt = co.NmtState.BOOTUP
@@ -196,22 +193,23 @@ class EmulatedCia402Drive:
         self._compile_pdos()
         self._read_app_config()
 
-    def _store(self, index: int, sub: int, dtype: co.DataType, value: int) -> None:
-        self.local.data_store.setdefault(index, {})[sub] = co.encode_value(dtype, value)
+    def _store(self, entry: co.ObjectEntry, value: int) -> None:
+        self.local.data_store.setdefault(entry.index, {})[entry.subindex] = co.encode_value(entry.data_type, value)
 
     def _load_defaults(self) -> None:
         sc = self.scaling
-        self._store(0x6076, 0, co.DataType.UNSIGNED32, sc.rated_torque_mnm)
-        self._store(0x6072, 0, co.DataType.UNSIGNED16, sc.max_torque_permille)
-        self._store(0x608F, 1, co.DataType.UNSIGNED32, sc.encoder_counts_per_rev)
+        self._store(co.OD_MOTOR_RATED_TORQUE, sc.rated_torque_mnm)
+        self._store(co.OD_MAX_TORQUE, sc.max_torque_permille)
+        self._store(co.OD_POSITION_ENCODER_RESOLUTION_INCREMENTS, sc.encoder_counts_per_rev)
         self._load_comm_defaults()
 
     def _load_comm_defaults(self) -> None:
         o = self.options
         if o.producer_heartbeat_ms is not None:
-            self._store(0x1017, 0, co.DataType.UNSIGNED16, o.producer_heartbeat_ms)
+            self._store(co.OD_PRODUCER_HEARTBEAT_TIME, o.producer_heartbeat_ms)
         if o.consumer_heartbeat_ms:
-            self._store(0x1016, 1, co.DataType.UNSIGNED32, (o.master_node_id << 16) | o.consumer_heartbeat_ms)
+            self._store(co.OD_CONSUMER_HEARTBEAT_TIME_1,
+                        co.consumer_heartbeat_value(o.master_node_id, o.consumer_heartbeat_ms))
 
     def _od_var(self, index: int, sub: int) -> Any:
         obj = self.local.object_dictionary[index]
@@ -226,11 +224,13 @@ class EmulatedCia402Drive:
             raw = self.local.get_data(index, sub)
         return int(self._od_var(index, sub).decode_raw(raw))
 
+    def _entry_int(self, entry: co.ObjectEntry, override: tuple[int, int, bytes] | None = None) -> int:
+        return self._od_int(entry.index, entry.subindex, override)
+
     def _read_heartbeat_config(self, override: tuple[int, int, bytes] | None = None) -> None:
-        self.producer_hb_ms = self._od_int(0x1017, 0, override)
-        consumer = self._od_int(0x1016, 1, override)
-        self.consumer_node = (consumer >> 16) & 0x7F
-        self.consumer_ms = consumer & 0xFFFF
+        self.producer_hb_ms = self._entry_int(co.OD_PRODUCER_HEARTBEAT_TIME, override)
+        consumer = self._entry_int(co.OD_CONSUMER_HEARTBEAT_TIME_1, override)
+        self.consumer_node, self.consumer_ms = co.consumer_heartbeat_fields(consumer)
         self.rx_ids.discard(getattr(self, "_consumer_hb_id", -1))
         self._consumer_hb_id = co.COB_HEARTBEAT_BASE + self.consumer_node
         if self.consumer_ms and self.consumer_node:
@@ -238,36 +238,32 @@ class EmulatedCia402Drive:
         self._consumer_deadline_ns = None  # (re)start on the next heartbeat received
 
     def _read_app_config(self, override: tuple[int, int, bytes] | None = None) -> None:
-        self.rated_mnm = self._od_int(0x6076, 0, override)
-        self.max_permille = self._od_int(0x6072, 0, override)
-        self.limit_min = self._od_int(0x607D, 1, override)
-        self.limit_max = self._od_int(0x607D, 2, override)
-        self.quick_stop_code = self._od_int(0x605A, 0, override)
+        self.rated_mnm = self._entry_int(co.OD_MOTOR_RATED_TORQUE, override)
+        self.max_permille = self._entry_int(co.OD_MAX_TORQUE, override)
+        self.limit_min = self._entry_int(co.OD_SOFTWARE_POSITION_LIMIT_MIN, override)
+        self.limit_max = self._entry_int(co.OD_SOFTWARE_POSITION_LIMIT_MAX, override)
+        self.quick_stop_code = self._entry_int(co.OD_QUICK_STOP_OPTION_CODE, override)
 
     def _mapping(self, map_index: int, override: tuple[int, int, bytes] | None) -> tuple[tuple[int, int, int], ...]:
-        n = self._od_int(map_index, 0, override)
-        out = []
-        for sub in range(1, n + 1):
-            v = self._od_int(map_index, sub, override)
-            out.append((v >> 16, (v >> 8) & 0xFF, v & 0xFF))
-        return tuple(out)
+        n = self._od_int(map_index, co.PDO_MAPPING_COUNT, override)
+        return tuple(co.mapping_fields(self._od_int(map_index, sub, override)) for sub in range(1, n + 1))
 
     def _compile_pdos(self, override: tuple[int, int, bytes] | None = None) -> None:
         od = self.local.object_dictionary
-        rcob = self._od_int(0x1400, 1, override)
-        tcob = self._od_int(0x1800, 1, override)
-        rmap = self._mapping(0x1600, override)
-        tmap = self._mapping(0x1A00, override)
+        rcob = self._entry_int(co.OD_RPDO1_COB_ID, override)
+        tcob = self._entry_int(co.OD_TPDO1_COB_ID, override)
+        rmap = self._mapping(_Obj.RPDO1_MAPPING, override)
+        tmap = self._mapping(_Obj.TPDO1_MAPPING, override)
         rvars, rlen = _pdo_map_struct(rmap, od)
         tvars, tlen = _pdo_map_struct(tmap, od)
-        self.tpdo_trans = self._od_int(0x1800, 2, override)
+        self.tpdo_trans = self._entry_int(co.OD_TPDO1_TRANSMISSION_TYPE, override)
         self.rx_ids.discard(getattr(self, "rpdo_id", -1))
-        self.rpdo_id = rcob & _COB_MASK
-        self.rpdo_valid = not rcob & _PDO_NOT_VALID and bool(rmap)
+        self.rpdo_id = rcob & co.PDO_COB_ID_MASK
+        self.rpdo_valid = not rcob & co.PDO_COB_ID_NOT_VALID and bool(rmap)
         if self.rpdo_valid:
             self.rx_ids.add(self.rpdo_id)
-        self.tpdo_id = tcob & _COB_MASK
-        self.tpdo_valid = not tcob & _PDO_NOT_VALID and bool(tmap)
+        self.tpdo_id = tcob & co.PDO_COB_ID_MASK
+        self.tpdo_valid = not tcob & co.PDO_COB_ID_NOT_VALID and bool(tmap)
         self._rpdo_default = rmap == _DEFAULT_RPDO
         self._tpdo_default = tmap == _DEFAULT_TPDO
         self._rpdo_vars, self._rpdo_len = rvars, rlen
@@ -293,23 +289,23 @@ class EmulatedCia402Drive:
         return self.scaling.counts_s_from_velocity_m_s(self.host.bank.plants[self.index].velocity_mps)
 
     def _live(self, index: int, sub: int) -> int | None:
-        if index == 0x6041:
+        if index == _Obj.STATUSWORD:
             return self.statusword
-        if index == 0x6064:
+        if index == _Obj.POSITION_ACTUAL:
             return self.position_counts
-        if index == 0x606C:
+        if index == _Obj.VELOCITY_ACTUAL:
             return self.velocity_counts_s
-        if index == 0x6061:
+        if index == _Obj.MODES_OF_OPERATION_DISPLAY:
             return self.mode_display
-        if index == 0x6077:
+        if index == _Obj.TORQUE_ACTUAL:
             return self.torque_actual_permille
-        if index == 0x1001:
+        if index == _Obj.ERROR_REGISTER:
             return self.error_register
-        if index == 0x6040:
+        if index == _Obj.CONTROLWORD:
             return self.controlword
-        if index == 0x6071:
+        if index == _Obj.TARGET_TORQUE:
             return self.target_permille
-        if index == 0x6060:
+        if index == _Obj.MODES_OF_OPERATION:
             return self.mode
         return None
 
@@ -320,8 +316,8 @@ class EmulatedCia402Drive:
         if self.nmt in (co.NmtState.STOPPED, co.NmtState.BOOTUP):
             return  # no SDO in STOPPED (and before boot-up)
         self.host.count("sdo_requests")
-        if len(data) == co.SDO_DLC and data[0] >> 5 == 7:  # no client command specifier 7 (CiA 301)
-            index, sub = int.from_bytes(bytes(data[1:3]), "little"), data[3]
+        if len(data) == co.SDO_DLC and co.sdo_client_command(data) == co.SDO_CCS_RESERVED:
+            index, sub = co.sdo_address(data)
             self.host.send(co.cob_id(co.FrameKind.SDO_TX, self.node_id), co.encode_sdo_abort(index, sub,
                                                                                             co.SDO_ABORT_COMMAND))
             return
@@ -335,43 +331,45 @@ class EmulatedCia402Drive:
         value = od.decode_raw(raw)
         ov = (index, subindex, raw)
         with self._lock:
-            if index == 0x6040:
+            if index == _Obj.CONTROLWORD:
                 self._apply_controlword(int(value))
-            elif index == 0x6060:
+            elif index == _Obj.MODES_OF_OPERATION:
                 self._set_mode(int(value))
-            elif index == 0x6071:
+            elif index == _Obj.TARGET_TORQUE:
                 self.target_permille = int(value)
-            elif index in (0x6072, 0x6076, 0x607D, 0x605A):
+            elif index in _APP_CONFIG_OBJECTS:
                 self._read_app_config(ov)
-            elif index in (0x1016, 0x1017):
+            elif index in _HEARTBEAT_OBJECTS:
                 self._read_heartbeat_config(ov)
                 self._next_hb_ns = None  # restart the producer timer at the next service
-            elif index in (0x1400, 0x1600, 0x1800, 0x1A00):
+            elif index in _PDO_OBJECTS:
                 self._check_pdo_write(index, subindex, int(value))
                 self._compile_pdos(ov)
-            elif index in (0x6041, 0x6064, 0x606C, 0x6061, 0x6077):
+            elif index in _READ_ONLY_OBJECTS:
                 raise SdoAbortedError(co.SDO_ABORT_READ_ONLY)
 
     def _check_pdo_write(self, index: int, subindex: int, value: int) -> None:
         """CiA 301's order for changing a PDO: make it invalid (COB-ID bit 31), set the mapping's
         sub-index 0 to 0, write the entries, set sub-index 0, make it valid. Anything else is aborted,
         and so is a transmission type or event timer this emulator does not produce."""
-        comm = 0x1400 if index in (0x1400, 0x1600) else 0x1800
-        valid = not self._od_int(comm, 1) & _PDO_NOT_VALID
-        if index in (0x1600, 0x1A00):
+        rpdo = index in (_Obj.RPDO1_COMM, _Obj.RPDO1_MAPPING)
+        comm = _Obj.RPDO1_COMM if rpdo else _Obj.TPDO1_COMM
+        valid = not self._od_int(comm, co.PDO_COMM_COB_ID) & co.PDO_COB_ID_NOT_VALID
+        if index in (_Obj.RPDO1_MAPPING, _Obj.TPDO1_MAPPING):
             if valid:
                 raise SdoAbortedError(co.SDO_ABORT_UNSUPPORTED_ACCESS)  # the PDO must be invalid first
-            if subindex >= 1 and self._od_int(index, 0):
+            if subindex >= 1 and self._od_int(index, co.PDO_MAPPING_COUNT):
                 raise SdoAbortedError(co.SDO_ABORT_UNSUPPORTED_ACCESS)  # sub-index 0 must be 0 first
             if subindex >= 1 and value:  # the entry itself: an object that exists, is mappable, of that length
-                _pdo_map_struct(((value >> 16, (value >> 8) & 0xFF, value & 0xFF),), self.local.object_dictionary)
-        if index == 0x1800 and subindex == 2 and not 1 <= value <= co.SYNC_COUNTER_MAX:
-            raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)  # only synchronous TPDOs (1..240) are produced
-        if index == 0x1800 and subindex == 5 and value:
-            raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)  # no event timer: it would never fire
+                _pdo_map_struct((co.mapping_fields(value),), self.local.object_dictionary)
+        if index == _Obj.TPDO1_COMM:
+            if subindex == co.PDO_COMM_TRANSMISSION_TYPE and not 1 <= value <= co.SYNC_COUNTER_MAX:
+                raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)  # only synchronous TPDOs (1..240) are produced
+            if subindex == co.PDO_COMM_EVENT_TIMER and value:
+                raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)  # no event timer: it would never fire
 
     def _set_mode(self, mode: int) -> None:
-        supported = self._od_int(0x6502, 0)
+        supported = self._entry_int(co.OD_SUPPORTED_DRIVE_MODES)
         ok = mode == 0 or (mode > 0 and supported & (1 << (mode - 1)))
         if not ok:
             raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)
@@ -402,7 +400,7 @@ class EmulatedCia402Drive:
         if len(data) != want:  # CiA 301: not processed, and said so
             self.host.count("rx_malformed")
             self._emcy(co.EMCY_PDO_LENGTH_ERROR if len(data) < want else co.EMCY_PDO_LENGTH_EXCEEDED,
-                       ERR_REG_GENERIC | ERR_REG_COMMUNICATION)
+                       co.ERR_REG_GENERIC | co.ERR_REG_COMMUNICATION)
             return
         if self._rpdo_default:
             cw, torque = co.decode_rpdo1(data)
@@ -416,14 +414,14 @@ class EmulatedCia402Drive:
             n = len(var) // 8
             value = int(var.decode_raw(bytes(data[offset : offset + n])))
             offset += n
-            if var.index == 0x6040:
+            if var.index == _Obj.CONTROLWORD:
                 self._apply_controlword(value)
-            elif var.index == 0x6071:
+            elif var.index == _Obj.TARGET_TORQUE:
                 self.target_permille = value
-            elif var.index == 0x6060:
+            elif var.index == _Obj.MODES_OF_OPERATION:
                 with contextlib.suppress(SdoAbortedError):
                     self._set_mode(value)
-            elif var.index == 0x6072:
+            elif var.index == _Obj.MAX_TORQUE:
                 self.max_permille = value
 
     def _on_nmt(self, data: bytes | bytearray, now_ns: int) -> None:
@@ -470,18 +468,18 @@ class EmulatedCia402Drive:
         new_state, transition = co.drive_transition(self.state, cw, prev)
         if transition is None:
             return
-        if transition == 15:  # fault reset
+        if transition == co.TRANSITION_FAULT_RESET:
             self.error_register = 0
             self.last_error_code = 0
-            self._emcy(EMCY_ERROR_RESET, 0)
+            self._emcy(co.EMCY_ERROR_RESET, 0)
         if new_state is not co.Cia402State.OPERATION_ENABLED:
             self.target_permille = 0
         self.state = new_state
 
-    def fault(self, error_code: int = EMCY_DEVICE_HARDWARE, error_register: int = ERR_REG_GENERIC) -> None:
+    def fault(self, error_code: int = co.EMCY_DEVICE_HARDWARE, error_register: int = co.ERR_REG_GENERIC) -> None:
         """Fault the drive (transitions 13 + 14): EMCY, error register, statusword fault, torque off."""
         with self._lock:
-            self.error_register = (error_register | ERR_REG_GENERIC) & 0xFF
+            self.error_register = (error_register | co.ERR_REG_GENERIC) & 0xFF
             self.last_error_code = error_code & 0xFFFF
             self.state = co.Cia402State.FAULT
             self.target_permille = 0
@@ -533,7 +531,7 @@ class EmulatedCia402Drive:
         """Automatic transitions that depend on the plant (quick stop completed)."""
         if (
             self.state is co.Cia402State.QUICK_STOP_ACTIVE
-            and self.quick_stop_code in _QS_AUTO_DISABLE
+            and self.quick_stop_code in co.QUICK_STOP_OPTIONS_DISABLE
             and abs(self.host.bank.plants[self.index].velocity_mps) <= self._rest_velocity_mps
         ):
             with self._lock:
@@ -573,11 +571,11 @@ class EmulatedCia402Drive:
                 if self._next_hb_ns <= now_ns:  # fell behind (a stall): do not burst
                     self._next_hb_ns = now_ns + self.producer_hb_ms * 1_000_000
                 if not self.host.heartbeat_lost(self.index):
-                    self.host.send(self.heartbeat_id, bytes((int(self.nmt),)))
+                    self.host.send(self.heartbeat_id, co.encode_heartbeat(self.nmt))
                 else:
                     self.host.count("heartbeats_suppressed")
         deadline = self._consumer_deadline_ns
         if deadline is not None and now_ns > deadline:
             self._consumer_deadline_ns = None  # re-armed by the next heartbeat
             self.host.count("heartbeat_timeouts")
-            self.fault(EMCY_HEARTBEAT_ERROR, ERR_REG_GENERIC | ERR_REG_COMMUNICATION)
+            self.fault(co.EMCY_HEARTBEAT_ERROR, co.ERR_REG_GENERIC | co.ERR_REG_COMMUNICATION)

@@ -55,7 +55,7 @@ from rmtc_hil.config.emulator import ClockMode, EmulatorConfig, FaultKind, Fault
 from rmtc_hil.core.protocol import cia402 as co
 from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily
 from rmtc_hil.core.timing import DriveTimingModel, EncoderClock, advance_period
-from rmtc_hil.edge.emulator.cia402_node import EMCY_DEVICE_HARDWARE, EmulatedCia402Drive
+from rmtc_hil.edge.emulator.cia402_node import EmulatedCia402Drive
 from rmtc_hil.edge.emulator.faults import FaultEvent, FaultInjector
 from rmtc_hil.edge.emulator.odrive_axis import EmulatedOdriveAxis
 from rmtc_hil.edge.emulator.plant_bank import PlantBank
@@ -341,7 +341,7 @@ class Emulator:
             self.stats["glitches"] += 1
         elif s.kind is FaultKind.DRIVE_FAULT:
             if self.cia402:
-                code = EMCY_DEVICE_HARDWARE if s.error_code is None else s.error_code & 0xFFFF
+                code = co.EMCY_DEVICE_HARDWARE if s.error_code is None else s.error_code & 0xFFFF
                 self.cia402[ev.stage].fault(code, s.error_register)
             else:
                 bits = self.config.odrive.axis_error_on_fault if s.error_code is None else s.error_code
