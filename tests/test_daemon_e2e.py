@@ -189,12 +189,12 @@ def test_bus_off_trips_and_disables(virtual_channel: str) -> None:
         d = system.daemon
         d.stop_on_fault = True
         system.loop.run(max_cycles=150)
-        assert d.sup.fault is None and d.moves.active_move_id is not None  # mid-move
+        assert d.supervisor.fault is None and d.moves.active_move_id is not None  # mid-move
         system.group.transport.inject(
             can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, data=bytes(8), is_extended_id=False)
         )
         system.loop.run(max_cycles=50)
-        assert "bus" in d.sup.fault_text() and d.faults == 1
+        assert "bus" in d.supervisor.fault_text() and d.faults == 1
         emulated = [e.state is co.Cia402State.OPERATION_ENABLED for e in system.emulator.cia402]
     assert all(dr.state in (DriveState.DISABLED, DriveState.FAULT) for dr in system.group.drives)
     assert emulated == [False, False]
@@ -261,20 +261,21 @@ def test_fault_latches_until_clear_then_enable_and_move(virtual_channel: str) ->
     with build_system(cfg, realtime=False) as system:
         d, loop = system.daemon, system.loop
         loop.run(max_cycles=200)
-        assert d.sup.tripped and "0x2310" in d.sup.fault_text()
+        assert d.supervisor.tripped and "0x2310" in d.supervisor.fault_text()
         assert all(dr.state in (DriveState.DISABLED, DriveState.FAULT) for dr in system.group.drives)
         d.submit("enable")
         loop.run(max_cycles=5)
-        assert d.sup.tripped and "clear it first" in str(d.last_command_error)
+        assert d.supervisor.tripped and "clear it first" in str(d.last_command_error)
         d.submit("clear")
         loop.run(max_cycles=300)  # the drives' quick stop runs out (the frictionless fine stage coasts)
-        assert not d.sup.tripped and all(dr.state is not DriveState.FAULT for dr in system.group.drives)
+        assert not d.supervisor.tripped and all(dr.state is not DriveState.FAULT for dr in system.group.drives)
         d.submit("enable")
         loop.run(max_cycles=5)
-        assert all(dr.state is DriveState.ENABLED for dr in system.group.drives), (d.last_command_error, d.sup.mode)
+        assert all(dr.state is DriveState.ENABLED for dr in system.group.drives), (d.last_command_error,
+                                                                                    d.supervisor.mode)
         d.submit("move", 0.03)
         loop.run(max_cycles=1000)
-        assert d.moves.settled >= 1 and abs(sum(d.positions) - 0.03) < 10e-6 and not d.sup.tripped
+        assert d.moves.settled >= 1 and abs(sum(d.positions) - 0.03) < 10e-6 and not d.supervisor.tripped
 
 
 def _rate_limited(channel: str, du_max: float) -> SystemConfig:

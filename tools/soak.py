@@ -182,14 +182,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         wall_s = time.perf_counter() - t0
         t_clock1 = clock.now_ns()
         summary = d.summary()
-        sup = d.sup
+        supervisor = d.supervisor
         emu_cycles = soak.emu_cycle - emu_cycle0
         plant_dt = emu.bank.time_s - plant_t0 - (emu.cycle - soak.emu_cycle) * emu.period_s
         states = [dr.state.value for dr in system.group.drives]
         drive_faults = [dr.fault_reason for dr in system.group.drives if dr.state is DriveState.FAULT]
         emu_summary = emu.summary()
         stats = result.stats
-        mode = sup.mode
+        mode = supervisor.mode
     gc.collect()
     rss_end = rss_bytes()
     n = result.cycles

@@ -305,7 +305,7 @@ def build_system(
             sink.set_metadata(recording_metadata(cfg, source, analysis))
         law = build_law(cfg)
         moves = build_moves(cfg)
-        sup = Supervisor(cfg.safety, cfg.loop.period_s)
+        supervisor = Supervisor(cfg.safety, cfg.loop.period_s)
         loop = FixedRateLoop.from_config(lambda k, t: None, cfg.loop, clock)
         group, emulator = start_drives(cfg, closers, with_emulator=with_emulator, clear_faults=clear_faults)
         for d in group.drives:  # the operator cleared these: on the record, at cycle 0
@@ -316,7 +316,7 @@ def build_system(
                                    EventLevel.WARN)
         u_limits = (cfg.control.gains.u_max_v,) + ((cfg.control.fine.gains.u_max_v,) if cfg.control.fine else ())
         daemon = Daemon(
-            group, law, moves, sup, sink, loop.stats,
+            group, law, moves, supervisor, sink, loop.stats,
             period_s=cfg.loop.period_s, u_limits_v=u_limits,
             fine_range_m=cfg.control.fine.range_m if cfg.control.fine else None,
             peer=None, status_every=cfg.loop.status_every_cycles, command_queue=cfg.ctl.queue_size,
@@ -336,7 +336,7 @@ def build_system(
         if cfg.loop.reference_time is ReferenceTime.CYCLES:  # a lockstep emulator in another process
             daemon.lockstep_time = True
         # start from the measured position, enabled, holding
-        sup.enable()
+        supervisor.enable()
         daemon.script.extend(_script_targets(cfg))
         if cfg.script.loop:
             daemon.script_loop = tuple(daemon.script)

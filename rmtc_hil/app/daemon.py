@@ -86,7 +86,7 @@ class Daemon:
         self.law = law
         self.dual = isinstance(law, DualStageController)
         self.moves = moves
-        self.sup = supervisor
+        self.supervisor = supervisor
         self.sink = sink
         self.stats = stats
         self.period_s = period_s
@@ -135,13 +135,13 @@ class Daemon:
         self.channels: Channels = sink.channels if hasattr(sink, "channels") else standard_channels(self.dual)
         self.row = np.zeros(len(self.channels), dtype=np.float64)
         ix = self.channels.index
-        self._i: dict[str, int] = {p: ix(p) for p in self.channels.paths}
+        self._column: dict[str, int] = {p: ix(p) for p in self.channels.paths}  #: telemetry path -> row index
         for i, stage in enumerate(("coarse", "fine")[: self.n_axes]):
-            self.row[self._i[f"{stage}/u_limit_pos_v"]] = u_limits_v[i]
-            self.row[self._i[f"{stage}/u_limit_neg_v"]] = -u_limits_v[i]
+            self.row[self._column[f"{stage}/u_limit_pos_v"]] = u_limits_v[i]
+            self.row[self._column[f"{stage}/u_limit_neg_v"]] = -u_limits_v[i]
         if self.dual and fine_range_m is not None:
-            self.row[self._i["fine/stroke_limit_pos_m"]] = fine_range_m
-            self.row[self._i["fine/stroke_limit_neg_m"]] = -fine_range_m
+            self.row[self._column["fine/stroke_limit_pos_m"]] = fine_range_m
+            self.row[self._column["fine/stroke_limit_neg_m"]] = -fine_range_m
         # drive state changes become events on events/drive/<name> (checked once per cycle)
         self._drive_paths = [drive_event_path(d.name) for d in self.drives]
         self._drive_states: list[DriveState | None] = [None] * self.n_axes
@@ -164,8 +164,8 @@ class Daemon:
         try:
             cmd = req.cmd
             if cmd is CtlCommand.MOVE:
-                if self.sup.mode is not Mode.ENABLED:
-                    req.fail(f"not enabled (mode {self.sup.mode.value}); enable first")
+                if self.supervisor.mode is not Mode.ENABLED:
+                    req.fail(f"not enabled (mode {self.supervisor.mode.value}); enable first")
                     return
                 assert req.position_m is not None
                 req.ok(move_id=self.moves.push(req.position_m))
@@ -173,18 +173,18 @@ class Daemon:
                 self.moves.stop(t_s)
                 req.ok()
             elif cmd is CtlCommand.ENABLE:
-                if self.sup.tripped:
-                    req.fail(f"fault latched ({self.sup.fault_text()}); clear it first")
+                if self.supervisor.tripped:
+                    req.fail(f"fault latched ({self.supervisor.fault_text()}); clear it first")
                     return
                 if any(d.state is not DriveState.ENABLED for d in self.drives):
                     # drives disabled by a trip or a disable: walk them to enabled again. This blocks
                     # the loop for the enable sequence; no stage is under control meanwhile.
                     self.blocking(self.group.enable)
-                self.sup.enable()
-                req.ok(mode=self.sup.mode.value)
+                self.supervisor.enable()
+                req.ok(mode=self.supervisor.mode.value)
             elif cmd is CtlCommand.DISABLE:
-                self.sup.disable()
-                req.ok(mode=self.sup.mode.value)
+                self.supervisor.disable()
+                req.ok(mode=self.supervisor.mode.value)
             elif cmd is CtlCommand.CLEAR:
                 faulted = [d for d in self.drives if d.state is DriveState.FAULT]
                 if faulted:
@@ -194,8 +194,8 @@ class Daemon:
                             d.clear_fault()
 
                     self.blocking(reset_faults)
-                cleared = self.sup.clear()
-                req.ok(cleared=cleared, mode=self.sup.mode.value)
+                cleared = self.supervisor.clear()
+                req.ok(cleared=cleared, mode=self.supervisor.mode.value)
             else:
                 req.fail(f"{cmd.value}: not handled by the loop")
         except RmtcError as exc:
@@ -219,7 +219,7 @@ class Daemon:
         self.cycles += 1
         self.k = k
         group = self.group
-        sup = self.sup
+        supervisor = self.supervisor
         drives = self.drives
         t_s = k * self.period_s
         group.begin_cycle(now_ns)
@@ -227,16 +227,16 @@ class Daemon:
             self.peer(now_ns)
         seq = self._seq
         group.transport.receive_until(now_ns + self.frame_wait_ns, group.all_fresh(seq))
-        sup.begin_cycle(k, now_ns)
+        supervisor.begin_cycle(k, now_ns)
         tr = group.transport
         bus_state = tr.bus_state
-        sup.observe_bus(bus_state is BusState.BUS_OFF, bus_state is BusState.ERROR_PASSIVE)
+        supervisor.observe_bus(bus_state is BusState.BUS_OFF, bus_state is BusState.ERROR_PASSIVE)
         group.supervise(now_ns)
         rx_latest = 0
         for i, d in enumerate(drives):
-            sup.observe_drive(i, d.state is DriveState.FAULT, d.fault_reason)
+            supervisor.observe_drive(i, d.state is DriveState.FAULT, d.fault_reason)
             fb = d.read()
-            status = sup.observe_feedback(i, fb.sequence, fb.rx_time_ns, fb.position_m)
+            status = supervisor.observe_feedback(i, fb.sequence, fb.rx_time_ns, fb.position_m)
             seq[i] = fb.sequence
             if status is FrameStatus.FRESH or status is FrameStatus.RECOVERED:
                 self.positions[i] = fb.position_m
@@ -245,14 +245,14 @@ class Daemon:
         y1 = self.positions[0]
         y2 = self.positions[1] if self.dual else 0.0
         y_end = y1 + y2
-        if sup.take_disable():
-            if sup.mode is Mode.FAULT:
+        if supervisor.take_disable():
+            if supervisor.mode is Mode.FAULT:
                 self.faults += 1
                 group.quick_stop()
                 if self.stop_on_fault and self.on_stop is not None:
-                    self.on_stop(f"fault: {sup.fault_text()}")
+                    self.on_stop(f"fault: {supervisor.fault_text()}")
             group.disable()
-        if sup.take_reanchor():
+        if supervisor.take_reanchor():
             self._reanchor(y1, y2, t_s)
         self._drain_command(t_s)
         if self.ctl is not None:
@@ -265,7 +265,7 @@ class Daemon:
             script.clear()
         if not script and self.script_loop:
             script.extend(self.script_loop)
-        while script and len(self.moves.pending) < 2 and sup.mode is Mode.ENABLED:
+        while script and len(self.moves.pending) < 2 and supervisor.mode is Mode.ENABLED:
             try:
                 self.moves.push(script.popleft())
             except MoveRejected as exc:
@@ -273,7 +273,7 @@ class Daemon:
         law = self.law
         ref = self.ref
         out_c = out_f = None
-        if sup.step_controller:
+        if supervisor.step_controller:
             self.moves.update(t_s, y_end)
             yd, vd, ad = self.moves.reference(t_s)
             yn, vn, _ = self.moves.reference(t_s + self.period_s)
@@ -286,23 +286,23 @@ class Daemon:
                 ref.set_shifted(yl, vl, yln, vln, yo, vo)
             # the measurement is the position at the sample instant (t − age on a drive's own encoder
             # clock): compare it with the reference there, not at t
-            sup.check_following(ref.y_obs, y_end)
+            supervisor.check_following(ref.y_obs, y_end)
             fe = abs(ref.y_obs - y_end)
-            if fe > self.max_following_error_m and sup.mode is Mode.ENABLED:
+            if fe > self.max_following_error_m and supervisor.mode is Mode.ENABLED:
                 self.max_following_error_m = fe
             if isinstance(law, DualStageController):
                 o = law.step(k, y1, y2, ref)
                 out_c, out_f = o.coarse, o.fine
-                self.u[0] = sup.command(0, float(o.u1_v))
-                self.u[1] = sup.command(1, float(o.u2_v))
+                self.u[0] = supervisor.command(0, float(o.u1_v))
+                self.u[1] = supervisor.command(1, float(o.u2_v))
                 law.record_sent(self.u[0], self.u[1])  # observers/predictor: what the drives really got
             else:
                 out_c = law.step(k, y1, ref)
-                self.u[0] = sup.command(0, float(out_c.u_v))
+                self.u[0] = supervisor.command(0, float(out_c.u_v))
                 law.record_sent(self.u[0])
         else:
             for i in range(self.n_axes):
-                self.u[i] = sup.command(i, 0.0)
+                self.u[i] = supervisor.command(i, 0.0)
         for i, d in enumerate(drives):
             d.write(self.u[i], now_ns)
         if rx_latest:
@@ -326,48 +326,48 @@ class Daemon:
         out = law.coarse.out if isinstance(law, DualStageController) else law.out
         self.moves.reanchor(y1 + y2, t_s, velocity_mps=float(out.velocity_mps))
 
-    def _log(self, k: int, now_ns: int, y1: float, y2: float, oc: Any, of: Any) -> None:
-        r, i = self.row, self._i
+    def _log(self, k: int, now_ns: int, y1: float, y2: float, out_coarse: Any, out_fine: Any) -> None:
+        r, col = self.row, self._column
         ref_y = self.ref.y_obs  # the reference at the measurement's sample instant (= y_d(t) without age)
-        r[i["coarse/position_m"]] = y1
-        r[i["coarse/reference_m"]] = ref_y
-        r[i["coarse/error_m"]] = ref_y - y1
-        r[i["coarse/u_v"]] = self.u[0]
-        if oc is not None:
-            r[i["coarse/velocity_mps"]] = oc.velocity_mps
-            r[i["coarse/u_feedback_v"]] = oc.u_feedback_v
-            r[i["coarse/psi_hat_v"]] = oc.psi_hat_v
-            r[i["coarse/u_ff_v"]] = oc.u_ff_v
-            r[i["coarse/u_nmc_v"]] = oc.u_nmc_v
+        r[col["coarse/position_m"]] = y1
+        r[col["coarse/reference_m"]] = ref_y
+        r[col["coarse/error_m"]] = ref_y - y1
+        r[col["coarse/u_v"]] = self.u[0]
+        if out_coarse is not None:
+            r[col["coarse/velocity_mps"]] = out_coarse.velocity_mps
+            r[col["coarse/u_feedback_v"]] = out_coarse.u_feedback_v
+            r[col["coarse/psi_hat_v"]] = out_coarse.psi_hat_v
+            r[col["coarse/u_ff_v"]] = out_coarse.u_ff_v
+            r[col["coarse/u_nmc_v"]] = out_coarse.u_nmc_v
         y_end = y1 + y2
         if self.dual:
-            r[i["fine/position_m"]] = y2
-            r[i["fine/reference_m"]] = ref_y - y1
-            r[i["fine/error_m"]] = ref_y - y_end
-            r[i["fine/u_v"]] = self.u[1]
-            r[i["fine/stroke_m"]] = y2
-            if of is not None:
-                r[i["fine/velocity_mps"]] = of.velocity_mps
-                r[i["fine/u_feedback_v"]] = of.u_feedback_v
-                r[i["fine/psi_hat_v"]] = of.psi_hat_v
-                r[i["fine/u_ff_v"]] = of.u_ff_v
-                r[i["fine/u_nmc_v"]] = of.u_nmc_v
-        r[i["endpoint/position_m"]] = y_end
-        r[i["endpoint/reference_m"]] = ref_y
-        r[i["endpoint/error_m"]] = ref_y - y_end
+            r[col["fine/position_m"]] = y2
+            r[col["fine/reference_m"]] = ref_y - y1
+            r[col["fine/error_m"]] = ref_y - y_end
+            r[col["fine/u_v"]] = self.u[1]
+            r[col["fine/stroke_m"]] = y2
+            if out_fine is not None:
+                r[col["fine/velocity_mps"]] = out_fine.velocity_mps
+                r[col["fine/u_feedback_v"]] = out_fine.u_feedback_v
+                r[col["fine/psi_hat_v"]] = out_fine.psi_hat_v
+                r[col["fine/u_ff_v"]] = out_fine.u_ff_v
+                r[col["fine/u_nmc_v"]] = out_fine.u_nmc_v
+        r[col["endpoint/position_m"]] = y_end
+        r[col["endpoint/reference_m"]] = ref_y
+        r[col["endpoint/error_m"]] = ref_y - y_end
         st = self.stats
         pacer = getattr(self.loop, "pacer", None)
         if pacer is not None:  # this cycle's wake-up
-            r[i["loop/lateness_s"]] = pacer.late_ns * 1e-9
-            r[i["loop/overruns"]] = pacer.overruns
+            r[col["loop/lateness_s"]] = pacer.late_ns * 1e-9
+            r[col["loop/overruns"]] = pacer.overruns
         else:
-            r[i["loop/lateness_s"]] = st.last_late_ns * 1e-9
-            r[i["loop/overruns"]] = st.overruns
-        r[i["loop/compute_s"]] = st.last_compute_ns * 1e-9  # the previous cycle's (this one is not over)
+            r[col["loop/lateness_s"]] = st.last_late_ns * 1e-9
+            r[col["loop/overruns"]] = st.overruns
+        r[col["loop/compute_s"]] = st.last_compute_ns * 1e-9  # the previous cycle's (this one is not over)
         if st.latencies:
-            r[i["loop/latency_s"]] = st.latency_ns[(st.latencies - 1) % st.capacity] * 1e-9
+            r[col["loop/latency_s"]] = st.latency_ns[(st.latencies - 1) % st.capacity] * 1e-9
         self.sink.log_cycle(k, now_ns, r)
-        events = self.sup.events
+        events = self.supervisor.events
         while events:
             ev = events.popleft()
             level = EventLevel.ERROR if ev.kind == "trip" else EventLevel.INFO
@@ -390,8 +390,8 @@ class Daemon:
         """Status snapshot for ctl (a new dict swapped in; readers never see a half-written one)."""
         self.status = {
             "cycle": k,
-            "mode": self.sup.mode.value,
-            "fault": self.sup.fault_text(),
+            "mode": self.supervisor.mode.value,
+            "fault": self.supervisor.fault_text(),
             "positions_m": list(self.positions),
             "endpoint_m": sum(self.positions[:2]) if self.dual else self.positions[0],
             "target_m": self.moves.target_m,
@@ -445,8 +445,8 @@ class Daemon:
         return {
             "moves_completed": self.moves.completed,
             "moves_settled": self.moves.settled,
-            "faults": self.faults + (1 if self.sup.mode is Mode.FAULT and self.faults == 0 else 0),
-            "fault": self.sup.fault_text() if self.sup.fault is not None else None,
+            "faults": self.faults + (1 if self.supervisor.mode is Mode.FAULT and self.faults == 0 else 0),
+            "fault": self.supervisor.fault_text() if self.supervisor.fault is not None else None,
             "max_following_error_m": self.max_following_error_m,
             #: faults the drives were in at start-up, cleared because the operator said so (--clear-faults)
             "faults_cleared_at_start": {d.name: d.cleared_at_start for d in self.drives

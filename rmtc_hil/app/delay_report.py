@@ -125,51 +125,51 @@ def residual_m(s: SeedStats) -> float:
 
 def render(d: DelayData) -> list[str]:
     """Markdown lines of section 6."""
-    L: list[str] = []
-    A = L.append
+    lines: list[str] = []
+    add = lines.append
     n = len(d.seeds)
     tms = timings()
-    A("## 6. With drive delay")
-    A("")
-    A("Real drives are not the paper's ideal drive. A CiA 402 drive applies a synchronous RPDO at the *next* "
+    add("## 6. With drive delay")
+    add("")
+    add("Real drives are not the paper's ideal drive. A CiA 402 drive applies a synchronous RPDO at the *next* "
       "SYNC, one period after it was computed, through its current loop (`cia402-sync`: 1 period + a 0.2 ms "
       "first-order lag, encoder latched at SYNC, per-mille torque); an ODrive applies torque when it arrives "
       "(0.2 ms into the cycle, current loop τ = 1 ms) but samples its encoder on its own 1 kHz clock, so the "
       "position the master reads is 0 to T old (`odrive-async`: the phase here is 0.5 T, drift 50 ppm). The "
       "same timing model drives the simulator and the emulator (rmtc_hil.core.timing).")
-    A("")
-    A(f"Worst settle time to ±10 µm over {n} seeds, as a multiple of t_f (\"never\": at least one seed does not "
+    add("")
+    add(f"Worst settle time to ±10 µm over {n} seeds, as a multiple of t_f (\"never\": at least one seed does not "
       f"settle within the {DURATION_S:g} s run):")
-    A("")
+    add("")
     for case in CASES:
-        A(f"**Case {case}**")
-        A("")
+        add(f"**Case {case}**")
+        add("")
         header = ["law", *[label for label, _ in tms]]
         rows = [[law.label, *[_cell(d.stats[(li, ti, case)]) for ti in range(len(tms))]]
                 for li, law in enumerate(LAWS)]
-        A("| " + " | ".join(header) + " |")
-        A("|" + "---|" * len(header))
+        add("| " + " | ".join(header) + " |")
+        add("|" + "---|" * len(header))
         for r in rows:
-            A("| " + " | ".join(r) + " |")
-        A("")
-    A("**The loops, on the nominal plant** (rmtc_hil.core.analysis: linearised from the running code):")
-    A("")
-    A("| law | timing | gains | closed loop |")
-    A("|---|---|---|---|")
+            add("| " + " | ".join(r) + " |")
+        add("")
+    add("**The loops, on the nominal plant** (rmtc_hil.core.analysis: linearised from the running code):")
+    add("")
+    add("| law | timing | gains | closed loop |")
+    add("|---|---|---|---|")
     for li, law in enumerate(LAWS):
         if law.kind is K.PTOS:
             continue
         for ti, (label, _tm) in enumerate(tms):
             g = d.gains[(li, ti)]
             gt = f"K_P = {g.k_p:.0f}, K_D = {g.k_d:.1f}, {q_text(g.q_gain, g.q_pole, g.q_order)}"
-            A(f"| {law.label} | {label} | {gt} | {_margin_text(d.analysis[(li, ti)])} |")
-    A("")
+            add(f"| {law.label} | {label} | {gt} | {_margin_text(d.analysis[(li, ti)])} |")
+    add("")
     unaware0 = d.analysis[(3, 0)]
     unaware1 = d.analysis[(3, 1)]
     paper0 = d.analysis[(0, 0)]
     dm0 = unaware0.margins[0].delay_margin_s if unaware0 is not None and unaware0.stable else None
     dmp = paper0.margins[0].delay_margin_s if paper0 is not None and paper0.stable else None
-    A("**Why the delay-unaware law fails.** "
+    add("**Why the delay-unaware law fails.** "
       + (f"At zero delay the paper's gains leave a delay margin of only {dm0 * 1e3:.2f} ms (ours) and "
          f"{dmp * 1e3:.2f} ms (the paper's law): " if dm0 is not None and dmp is not None else "")
       + "less than the one period a CiA 402 drive adds, before its current loop and the filter (39)'s own "
@@ -179,20 +179,20 @@ def render(d: DelayData) -> list[str]:
          if unaware1 is not None and not unaware1.stable else "")
       + " Shifting the observers' u(k−1) by the delay (what the daemon did before) keeps the compensation "
         "consistent but leaves the PD acting on a state that is more than a period old.")
-    A("")
-    A("**The delay-aware law** (rmtc_hil.core.predictor) predicts the state to the instant its command takes "
+    add("")
+    add("**The delay-aware law** (rmtc_hil.core.predictor) predicts the state to the instant its command takes "
       "effect, from the commands already sent but not yet applied and the drive's lag state; it starts the "
       "prediction from the velocity at the sample instant (filter (39) advanced by its own lag along the model); "
       "the feed-forward leads by the same time; the observers compare with the input the drive actually "
       "applied over the last interval. On the nominal plant its loop is the undelayed one shifted in time. Its "
       f"gains come from the design rule: {RULE_TEXT}.")
-    A("")
+    add("")
     s4 = d.stats[(1, 1, 4)]
     resid = residual_m(s4) * 1e6
     g4 = d.gains[(1, 1)]
     st4 = s4["settle_time_s"]
     if st4.count == len(s4.seeds):
-        A(f"**Case 4 and the paper's law.** Made delay-aware, it settles case 4 at one period in every seed "
+        add(f"**Case 4 and the paper's law.** Made delay-aware, it settles case 4 at one period in every seed "
           f"(worst {st4.max / s4['t_f'].mean:.3f}·t_f; its error over the last {RESIDUAL_WINDOW_S:g} s stays within "
           f"{resid:.1f} µm). With the paper's first-order Q the rule reaches only 215 rad/s there and 10–12 µm of "
           "the 0.2 V, 40 rad/s disturbance remain, at the band: the RPC's ψ̂_F difference feeds the command back "
@@ -200,11 +200,11 @@ def render(d: DelayData) -> list[str]:
           f"(q_order {g4.q_order}: {q_text(g4.q_gain, g4.q_pole, g4.q_order)}) rolls that feedback off and "
           "cancels the observer's own lag, so the loop reaches a higher bandwidth (docs/drive-timing.md).")
     else:
-        A(f"**Not met**: the paper's law made delay-aware does not hold ±10 µm in case 4 at one period of delay "
+        add(f"**Not met**: the paper's law made delay-aware does not hold ±10 µm in case 4 at one period of delay "
           f"({st4.count}/{len(s4.seeds)} seeds settle; its error over the last {RESIDUAL_WINDOW_S:g} s reaches "
           f"{resid:.1f} µm, worst seed).")
-    A("")
-    return L
+    add("")
+    return lines
 
 
 def results(d: DelayData) -> dict[str, object]:

@@ -644,11 +644,13 @@ class PtosController:
         """PTOS keeps no record of its past inputs: nothing to correct."""
 
     def h_star(self, e: Signal, x2: Signal) -> Signal:
+        """h* of (36): the switching-curve function h1 where |e| > y_l, the linear h2 = −e + k1·x2 inside."""
         p = self.params
         ops = self.ops
-        h1 = -e - ops.sign(x2) * (self.c_log * ops.log1p(self.a_over_b * ops.abs(x2)) - p.phi_m) + x2 / self.a
-        h2 = -e + p.k1_s * x2
-        return ops.where(ops.abs(e) > p.y_l_m, h1, h2)
+        # (36): h1 (the switching-curve branch, outside the linear region) and h2 (the linear branch)
+        h_curve = -e - ops.sign(x2) * (self.c_log * ops.log1p(self.a_over_b * ops.abs(x2)) - p.phi_m) + x2 / self.a
+        h_linear = -e + p.k1_s * x2
+        return ops.where(ops.abs(e) > p.y_l_m, h_curve, h_linear)
 
     def step(self, k: int, measured_position_m: Signal, ref: ReferenceSample | None = None,
              extra_v: Signal = 0.0) -> ControlOutput:

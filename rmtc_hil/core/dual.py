@@ -65,10 +65,11 @@ def clip_fine_error(e: float, y2: float, range_m: float) -> float:
 # --------------------------------------------------------------------------- (33)–(34)
 
 
-def nmc_projection(tau_o: Signal, h1: float, h2: float) -> tuple[Signal, Signal]:
-    """(33) as corrected: n1 = −H1/(H1+H2)·τ_o, n2 = H2/(H1+H2)·τ_o (τ_o acts on the fine joint)."""
-    s = h1 + h2
-    return -(h1 / s) * tau_o, (h2 / s) * tau_o
+def nmc_projection(tau_o: Signal, inertia_coarse: float, inertia_fine: float) -> tuple[Signal, Signal]:
+    """(33) as corrected: n1 = −H1/(H1+H2)·τ_o, n2 = H2/(H1+H2)·τ_o (τ_o acts on the fine joint), with the
+    stages' inertias H1 = ``inertia_coarse``, H2 = ``inertia_fine`` (H = 1/b, V/(m/s²))."""
+    total = inertia_coarse + inertia_fine
+    return -(inertia_coarse / total) * tau_o, (inertia_fine / total) * tau_o
 
 
 class FineCompensation(enum.Enum):
@@ -110,14 +111,16 @@ class NmcGains:
 
 
 class NullMotionController:
-    """(33)–(34): the null-motion inputs (n1, n2) from the fine stage's position and velocity."""
+    """(33)–(34): the null-motion inputs (n1, n2) from the fine stage's position and velocity.
 
-    def __init__(self, gains: NmcGains, h1: float, h2: float) -> None:
-        check(finite(h1) and h1 > 0.0, "h1", f"must be > 0, got {h1}")
-        check(finite(h2) and h2 > 0.0, "h2", f"must be > 0, got {h2}")
+    ``inertia_coarse`` and ``inertia_fine`` are the stages' H1, H2 = 1/b [V/(m/s²)] of their nominal models."""
+
+    def __init__(self, gains: NmcGains, inertia_coarse: float, inertia_fine: float) -> None:
+        check(finite(inertia_coarse) and inertia_coarse > 0.0, "inertia_coarse", f"must be > 0, got {inertia_coarse}")
+        check(finite(inertia_fine) and inertia_fine > 0.0, "inertia_fine", f"must be > 0, got {inertia_fine}")
         self.gains = gains
-        self.c1 = -h1 / (h1 + h2)
-        self.c2 = h2 / (h1 + h2)
+        self.c1 = -inertia_coarse / (inertia_coarse + inertia_fine)
+        self.c2 = inertia_fine / (inertia_coarse + inertia_fine)
 
     def step(self, y2: Signal, y2_dot: Signal) -> tuple[Signal, Signal]:
         if not self.gains.enabled:
@@ -269,8 +272,9 @@ class DualStageController:
         coarse = TrackingController(coarse_kind, coarse_model, cg, timing=tm)
         fine = FineController(fine_model, fg, range_m, cg.error_rate, timing=tm,
                               delay_compensation=cg.delay_compensation)
-        h1, h2 = 1.0 / coarse_model.b, 1.0 / fine_model.b
-        return cls(coarse, fine, NullMotionController(nmc if nmc is not None else NmcGains(), h1, h2))
+        inertia_coarse, inertia_fine = 1.0 / coarse_model.b, 1.0 / fine_model.b  # H1, H2 of (33)
+        return cls(coarse, fine, NullMotionController(nmc if nmc is not None else NmcGains(), inertia_coarse,
+                                                      inertia_fine))
 
     def record_sent(self, u1_sent: Signal, u2_sent: Signal) -> None:
         """The commands actually sent this step (after the supervisor's clamps)."""

@@ -5,18 +5,18 @@ Modes: DISABLED (outputs zero, drives disabled), ENABLED (commands pass through 
 
 Per cycle, in this order (the daemon's cycle; axis 0 = coarse, 1 = fine)::
 
-    sup.begin_cycle(k, now_ns)
-    sup.observe_bus(bus_off, error_passive)               # transport flags
-    sup.observe_drive(i, drive.state is DriveState.FAULT, drive.fault_reason)  # after drive.supervise
-    sup.observe_feedback(i, fb.sequence, fb.rx_time_ns, fb.position_m)   # each axis
-    if sup.take_disable():  disable every drive            # once, after a trip or a disable
-    if sup.take_reanchor(): controller.reset(measured); moves.reanchor(measured, t)
-    if sup.step_controller:                                # ENABLED and every axis has a fresh frame
-        ref = moves.reference(t); sup.check_following(ref_y, endpoint_y)
+    supervisor.begin_cycle(k, now_ns)
+    supervisor.observe_bus(bus_off, error_passive)                    # transport flags
+    supervisor.observe_drive(i, drive.state is DriveState.FAULT, drive.fault_reason)  # after drive.supervise
+    supervisor.observe_feedback(i, fb.sequence, fb.rx_time_ns, fb.position_m)  # each axis
+    if supervisor.take_disable():  disable every drive          # once, after a trip or a disable
+    if supervisor.take_reanchor(): controller.reset(measured); moves.reanchor(measured, t)
+    if supervisor.step_controller:                              # ENABLED and every axis has a fresh frame
+        ref = moves.reference(t); supervisor.check_following(ref_y, endpoint_y)
         out = controller.step(...)
-        u_i = sup.command(i, out.u_i)                      # clamps (|u|, du/dt, fine ±R) or trip
+        u_i = supervisor.command(i, out.u_i)                    # clamps (|u|, du/dt, fine ±R) or trip
     else:
-        u_i = sup.command(i, 0.0)                          # the held command, or 0 when not ENABLED
+        u_i = supervisor.command(i, 0.0)                        # the held command, or 0 when not ENABLED
     drive_i.write(u_i, now_ns)
 
 Missing or late encoder frames. A frame is *fresh* when its sequence differs from the last one

@@ -25,7 +25,7 @@ Daemon side::
             try: req.ok(move_id=moves.push(req.position_m))
             except MoveRejected as exc: req.fail(str(exc))
         ...
-    if n % 50 == 0: server.publish({"mode": sup.mode.value, ...})
+    if n % 50 == 0: server.publish({"mode": supervisor.mode.value, ...})
     ...at exit: server.close()          # removes the socket file
 
 The socket file is created with permission 0600 (only its owner may connect); a stale file from a
