@@ -277,7 +277,9 @@ class ReferenceSample:
 class ControlOutput:
     """One step's output: the applied (saturated) input and its parts (telemetry, tests).
 
-    u_v = clip(u_feedback_v + u_ff_v − psi_hat_v + u_nmc_v, ±u_max)."""
+    u_v = clip(u_feedback_v + u_ff_v − psi_hat_v + u_nmc_v, ±u_max). ``u_nmc_v`` is the null-motion
+    control input (33)–(34) added on this stage, NMC: n1 on the coarse stage and n2 on the fine stage
+    of a dual-stage law (:class:`rmtc_hil.core.dual.NullMotionController`), 0 on a single stage."""
 
     __slots__ = ("error_m", "error_rate_mps", "psi_hat_v", "u_feedback_v", "u_ff_v", "u_nmc_v", "u_v", "velocity_mps")
 

@@ -256,6 +256,14 @@ class Cia402Drive:
 
     # --- frames ----------------------------------------------------------------------------------
     def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
+        """One received frame of this node (the transport calls it for :meth:`arbitration_ids`).
+
+        TPDO1: the statusword and the position (a new feedback sequence); the fault bit latches FAULT,
+        and so does leaving OPERATION_ENABLED while ENABLED. Heartbeat: the NMT state and its time; after
+        configure(), a boot-up latches FAULT, and so does leaving NMT OPERATIONAL in any state but
+        CONFIGURED. EMCY: recorded, and any code but the error reset latches FAULT with its text. SDO:
+        the start-up session's traffic, counted and ignored. Any other identifier:
+        :class:`~rmtc_hil.errors.UnknownFrameError`."""
         if arbitration_id == self.tpdo1_cob:
             sw, counts = co.decode_tpdo1(data)
             self.statusword = sw
