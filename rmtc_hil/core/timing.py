@@ -65,7 +65,6 @@ class TimingPreset(enum.Enum):
     ODRIVE_ASYNC = "odrive-async"  #: torque applied on reception, encoder on the drive's 1 kHz ± 50 ppm
 
 
-
 @dataclass(frozen=True)
 class DriveTiming:
     """One drive's timing (module docstring). All times in seconds."""
