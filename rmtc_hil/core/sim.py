@@ -59,10 +59,6 @@ from rmtc_hil.core.trajectory import MinimumTimeTrajectory, plan
 
 FloatArray = NDArray[np.float64]
 
-UM = 1e-6
-
-
-
 
 # --------------------------------------------------------------------------- scenario
 
