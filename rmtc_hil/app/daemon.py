@@ -230,13 +230,13 @@ class Daemon:
         self.channels: Channels = sink.channels
         self.row = np.zeros(len(self.channels), dtype=np.float64)
         ix = self.channels.index
-        self._col: dict[str, int] = {p: ix(p) for p in self.channels.paths}
+        self._column: dict[str, int] = {p: ix(p) for p in self.channels.paths}
         for i, stage in enumerate(("coarse", "fine")[: self.n_axes]):
-            self.row[self._col[f"{stage}/u_limit_pos_v"]] = u_limits_v[i]
-            self.row[self._col[f"{stage}/u_limit_neg_v"]] = -u_limits_v[i]
+            self.row[self._column[f"{stage}/u_limit_pos_v"]] = u_limits_v[i]
+            self.row[self._column[f"{stage}/u_limit_neg_v"]] = -u_limits_v[i]
         if self.dual and fine_range_m is not None:
-            self.row[self._col["fine/stroke_limit_pos_m"]] = fine_range_m
-            self.row[self._col["fine/stroke_limit_neg_m"]] = -fine_range_m
+            self.row[self._column["fine/stroke_limit_pos_m"]] = fine_range_m
+            self.row[self._column["fine/stroke_limit_neg_m"]] = -fine_range_m
         # drive state changes become events on events/drive/<name> (checked once per cycle)
         self._drive_paths = [drive_event_path(d.name) for d in self.drives]
         self._drive_states: list[DriveState | None] = [None] * self.n_axes
@@ -336,32 +336,32 @@ class Daemon:
         then the drives (heartbeats, faults), then each drive's feedback (fresh, stale, lost); a trip
         quick-stops and disables the drives; a recovery re-anchors the law and the move at the
         measured position; then one in-process command, one ctl request and the script's moves."""
-        sup = self.supervisor
+        supervisor = self.supervisor
         group = self.group
-        sup.begin_cycle(k, now_ns)
+        supervisor.begin_cycle(k, now_ns)
         bus_state = group.transport.bus_state
-        sup.observe_bus(bus_state is BusState.BUS_OFF, bus_state is BusState.ERROR_PASSIVE)
+        supervisor.observe_bus(bus_state is BusState.BUS_OFF, bus_state is BusState.ERROR_PASSIVE)
         group.supervise(now_ns)
         rx_latest = 0
         seq = self._seq
         for i, d in enumerate(self.drives):
-            sup.observe_drive(i, d.state is DriveState.FAULT, d.fault_reason)
+            supervisor.observe_drive(i, d.state is DriveState.FAULT, d.fault_reason)
             fb = d.read()
-            status = sup.observe_feedback(i, fb.sequence, fb.rx_time_ns, fb.position_m)
+            status = supervisor.observe_feedback(i, fb.sequence, fb.rx_time_ns, fb.position_m)
             seq[i] = fb.sequence
             if status is FrameStatus.FRESH or status is FrameStatus.RECOVERED:
                 self.positions[i] = fb.position_m
                 if fb.rx_time_ns > rx_latest:
                     rx_latest = fb.rx_time_ns
         self._rx_latest_ns = rx_latest
-        if sup.take_disable():
-            if sup.mode is Mode.FAULT:
+        if supervisor.take_disable():
+            if supervisor.mode is Mode.FAULT:
                 self.faults += 1
                 group.quick_stop()
                 if self.stop_on_fault and self.on_stop is not None:
-                    self.on_stop(f"fault: {sup.fault_text()}")
+                    self.on_stop(f"fault: {supervisor.fault_text()}")
             group.disable()
-        if sup.take_reanchor():
+        if supervisor.take_reanchor():
             self._reanchor(t_s)
         self._drain_command(t_s)
         if self.ctl is not None:
@@ -385,28 +385,28 @@ class Daemon:
 
     def _control(self, k: int, t_s: float) -> None:
         """The reference, the law, the supervisor's clamp; the law's observers get the clamped command."""
-        sup = self.supervisor
+        supervisor = self.supervisor
         u = self.u
-        if not sup.step_controller:
+        if not supervisor.step_controller:
             self._out = None
             for i in range(self.n_axes):
-                u[i] = sup.command(i, 0.0)
+                u[i] = supervisor.command(i, 0.0)
             return
         y_end = self._endpoint()
         self._set_reference(t_s, y_end)
         # the measurement is the position at the sample instant (t − age on a drive's own encoder
         # clock): compare it with the reference there, not at t
         ref = self.ref
-        sup.check_following(ref.y_obs, y_end)
+        supervisor.check_following(ref.y_obs, y_end)
         fe = abs(ref.y_obs - y_end)
-        if fe > self.max_following_error_m and sup.mode is Mode.ENABLED:
+        if fe > self.max_following_error_m and supervisor.mode is Mode.ENABLED:
             self.max_following_error_m = fe
         pos = self.positions
         out = self.law.step(k, pos[0], pos[1] if self.dual else 0.0, ref)
         self._out = out
-        u[0] = sup.command(0, out.u1_v)
+        u[0] = supervisor.command(0, out.u1_v)
         if self.dual:
-            u[1] = sup.command(1, out.u2_v)
+            u[1] = supervisor.command(1, out.u2_v)
         self.law.record_sent(u)  # observers/predictor: what the drives really got
 
     def _set_reference(self, t_s: float, y_end: float) -> None:
@@ -453,7 +453,7 @@ class Daemon:
     def _log(self, k: int, now_ns: int, y1: float, y2: float, coarse: ControlOutput | None,
              fine: ControlOutput | None) -> None:
         """This cycle's telemetry row (a copy into the sink's ring), then the supervisor's and drives' events."""
-        r, i = self.row, self._col
+        r, i = self.row, self._column
         ref_y = self.ref.y_obs  # the reference at the measurement's sample instant (= y_d(t) without age)
         r[i["coarse/position_m"]] = y1
         r[i["coarse/reference_m"]] = ref_y

@@ -25,8 +25,8 @@ from rmtc_hil.config.resources import packaged_config
 from rmtc_hil.core.controllers import ControllerGains, ControllerKind
 from rmtc_hil.core.design import GainDesign
 from rmtc_hil.core.dual import FineStageGains, NmcGains
+from rmtc_hil.core.plant import Nominal
 from rmtc_hil.core.protocol.scaling import DriveFamily
-from rmtc_hil.core.sim import Nominal
 from rmtc_hil.core.timing import DriveTiming, TimingPreset, resolve
 from rmtc_hil.errors import ConfigError
 

@@ -27,7 +27,6 @@ ACCELERATION of (n1, n2), not the reaction of the two feedback loops to the null
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 
 from rmtc_hil.core.controllers import (
@@ -46,17 +45,8 @@ from rmtc_hil.core.controllers import (
     zeros_like,
 )
 from rmtc_hil.core.filters import Signal, VelocityFilter
+from rmtc_hil.core.params import check, finite
 from rmtc_hil.core.timing import DriveTiming
-
-
-def _check(cond: bool, field: str, message: str) -> None:
-    if not cond:
-        raise ValueError(f"{field}: {message}")
-
-
-def _finite(x: float) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
 
 # --------------------------------------------------------------------------- (28)–(29)
 
@@ -75,10 +65,11 @@ def clip_fine_error(e: float, y2: float, range_m: float) -> float:
 # --------------------------------------------------------------------------- (33)–(34)
 
 
-def nmc_projection(tau_o: Signal, h1: float, h2: float) -> tuple[Signal, Signal]:
-    """(33) as corrected: n1 = −H1/(H1+H2)·τ_o, n2 = H2/(H1+H2)·τ_o (τ_o acts on the fine joint)."""
-    s = h1 + h2
-    return -(h1 / s) * tau_o, (h2 / s) * tau_o
+def nmc_projection(tau_o: Signal, inertia_coarse: float, inertia_fine: float) -> tuple[Signal, Signal]:
+    """(33) as corrected: n1 = −H1/(H1+H2)·τ_o, n2 = H2/(H1+H2)·τ_o (τ_o acts on the fine joint), with the
+    stages' inertias H1 = ``inertia_coarse``, H2 = ``inertia_fine`` (H = 1/b, V/(m/s²))."""
+    total = inertia_coarse + inertia_fine
+    return -(inertia_coarse / total) * tau_o, (inertia_fine / total) * tau_o
 
 
 class FineCompensation(enum.Enum):
@@ -101,7 +92,7 @@ class FineStageGains:
 
     def __post_init__(self) -> None:
         check_loop_gains(self)
-        _check(isinstance(self.compensation, FineCompensation), "compensation", "must be a FineCompensation")
+        check(isinstance(self.compensation, FineCompensation), "compensation", "must be a FineCompensation")
 
 
 @dataclass(frozen=True)
@@ -113,21 +104,23 @@ class NmcGains:
     k_d: float = 40.0  #: V/(m/s)
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.enabled, bool), "enabled", f"must be true or false, got {self.enabled!r}")
+        check(isinstance(self.enabled, bool), "enabled", f"must be true or false, got {self.enabled!r}")
         for name in ("k_p", "k_d"):
             v = getattr(self, name)
-            _check(_finite(v) and v >= 0.0, name, f"must be a finite number >= 0, got {v!r}")
+            check(finite(v) and v >= 0.0, name, f"must be a finite number >= 0, got {v!r}")
 
 
 class NullMotionController:
-    """(33)–(34): the null-motion inputs (n1, n2) from the fine stage's position and velocity."""
+    """(33)–(34): the null-motion inputs (n1, n2) from the fine stage's position and velocity.
 
-    def __init__(self, gains: NmcGains, h1: float, h2: float) -> None:
-        _check(_finite(h1) and h1 > 0.0, "h1", f"must be > 0, got {h1}")
-        _check(_finite(h2) and h2 > 0.0, "h2", f"must be > 0, got {h2}")
+    ``inertia_coarse`` and ``inertia_fine`` are the stages' H1, H2 = 1/b [V/(m/s²)] of their nominal models."""
+
+    def __init__(self, gains: NmcGains, inertia_coarse: float, inertia_fine: float) -> None:
+        check(finite(inertia_coarse) and inertia_coarse > 0.0, "inertia_coarse", f"must be > 0, got {inertia_coarse}")
+        check(finite(inertia_fine) and inertia_fine > 0.0, "inertia_fine", f"must be > 0, got {inertia_fine}")
         self.gains = gains
-        self.c1 = -h1 / (h1 + h2)
-        self.c2 = h2 / (h1 + h2)
+        self.c1 = -inertia_coarse / (inertia_coarse + inertia_fine)
+        self.c2 = inertia_fine / (inertia_coarse + inertia_fine)
 
     def step(self, y2: Signal, y2_dot: Signal) -> tuple[Signal, Signal]:
         if not self.gains.enabled:
@@ -150,7 +143,7 @@ class FineController:
                  error_rate: ErrorRateMode = ErrorRateMode.FILTERED_DIFFERENCE, *,
                  input_delay_samples: int = 0, timing: DriveTiming | None = None,
                  delay_compensation: bool = True) -> None:
-        _check(_finite(range_m) and range_m > 0.0, "range_m", f"must be > 0, got {range_m}")
+        check(finite(range_m) and range_m > 0.0, "range_m", f"must be > 0, got {range_m}")
         self.model = model
         self.gains = gains
         self.range_m = float(range_m)
@@ -258,7 +251,7 @@ class DualStageController:
     """Fig. 6: coarse tracking law + fine end-point corrector (28)–(29) + optional NMC (33)–(34)."""
 
     def __init__(self, coarse: TrackingController, fine: FineController, nmc: NullMotionController) -> None:
-        _check(not coarse.kind.is_ptos, "coarse", "the coarse stage needs a tracking law (not PTOS)")
+        check(not coarse.kind.is_ptos, "coarse", "the coarse stage needs a tracking law (not PTOS)")
         self.coarse = coarse
         self.fine = fine
         self.nmc = nmc
@@ -279,8 +272,9 @@ class DualStageController:
         coarse = TrackingController(coarse_kind, coarse_model, cg, timing=tm)
         fine = FineController(fine_model, fg, range_m, cg.error_rate, timing=tm,
                               delay_compensation=cg.delay_compensation)
-        h1, h2 = 1.0 / coarse_model.b, 1.0 / fine_model.b
-        return cls(coarse, fine, NullMotionController(nmc if nmc is not None else NmcGains(), h1, h2))
+        inertia_coarse, inertia_fine = 1.0 / coarse_model.b, 1.0 / fine_model.b  # H1, H2 of (33)
+        return cls(coarse, fine, NullMotionController(nmc if nmc is not None else NmcGains(), inertia_coarse,
+                                                      inertia_fine))
 
     def record_sent(self, u1_sent: Signal, u2_sent: Signal) -> None:
         """The commands actually sent this step (after the supervisor's clamps)."""

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
-from rmtc_hil.config.loader import field_
+from rmtc_hil.core.params import field_
 from rmtc_hil.errors import ValueRangeError
 
 I32_MIN, I32_MAX = -0x80000000, 0x7FFFFFFF
