@@ -15,8 +15,18 @@ lost): once FAULT it ignores ``write`` and holds zero torque until :meth:`clear_
 from __future__ import annotations
 
 import enum
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
+
+import can
+
+from rmtc_hil.core.protocol.scaling import AxisScaling
+from rmtc_hil.errors import RmtcError
+
+if TYPE_CHECKING:
+    from rmtc_hil.edge.transport import CanTransport
 
 
 class DriveState(enum.Enum):
@@ -83,3 +93,128 @@ class Drive(Protocol):
     def disable(self) -> None: ...
 
     def clear_fault(self) -> None: ...
+
+
+class DriveBase:
+    """What every drive shares (the way python-can's ``BusABC`` carries what every bus shares): its
+    identity and scaling, the state and its fault latch, the latest encoder sample and its cached
+    :class:`Feedback`, the heartbeat-timeout check, the clamp of a command to the drive's limit,
+    and stopping that never raises. A protocol subclass adds its frames, its start-up and its
+    command frame; it calls :meth:`_register` at the end of its ``__init__`` and
+    :meth:`_new_sample` for each encoder frame."""
+
+    def __init__(
+        self,
+        name: str,
+        node_id: int,
+        transport: CanTransport,
+        scaling: AxisScaling,
+        *,
+        heartbeat_timeout_s: float,
+        now_ns: Callable[[], int] | None = None,
+    ) -> None:
+        self.name = name
+        self.node_id = node_id
+        self.transport = transport
+        self.scaling = scaling
+        self.now_ns = now_ns or transport.now_ns
+        self.heartbeat_timeout_ns = heartbeat_timeout_s * 1e9
+        self._state = DriveState.UNCONFIGURED
+        self._fault_reason: str | None = None
+        #: the fault the drive was in at start-up and that ``clear_faults`` cleared (None: there was none)
+        self.cleared_at_start: str | None = None
+        self.last_heartbeat_ns: int | None = None
+        #: heartbeats are supervised from here until the first one arrives (set by configure())
+        self._supervise_from_ns: int | None = None
+        self._position_m = 0.0
+        self._velocity_mps: float | None = None  #: None: the drive reports no velocity
+        self._rx_ns = 0
+        self._seq = 0
+        self._feedback = Feedback(0.0, None, 0, 0, False)
+        self._feedback_seq = -1
+        self.commands_clamped = 0
+        self.suppressed_errors = 0
+        self.last_suppressed_error: str | None = None
+
+    def _describe(self) -> str:
+        """How :attr:`fault_reason` names the drive."""
+        return f"{self.name} (node {self.node_id})"
+
+    def arbitration_ids(self) -> tuple[int, ...]:
+        raise NotImplementedError
+
+    def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
+        raise NotImplementedError
+
+    def _register(self) -> None:
+        for arbitration_id in self.arbitration_ids():
+            self.transport.register(arbitration_id, self.on_frame)
+
+    # --- state -------------------------------------------------------------------------------------
+    @property
+    def state(self) -> DriveState:
+        return self._state
+
+    @property
+    def fault_reason(self) -> str | None:
+        return self._fault_reason
+
+    def _latch_fault(self, reason: str) -> None:
+        """FAULT, keeping the first reason, until clear_fault()/enable() succeeds."""
+        if self._state is not DriveState.FAULT:
+            self._state = DriveState.FAULT
+            self._fault_reason = f"{self._describe()}: {reason}"
+        self._on_fault()
+
+    def _on_fault(self) -> None:
+        """Hook: what the protocol does when a fault latches (CiA 402: hold the power stage off)."""
+
+    # --- feedback ----------------------------------------------------------------------------------
+    def _new_sample(self, position_m: float, velocity_mps: float | None, rx_ns: int) -> None:
+        self._position_m = position_m
+        self._velocity_mps = velocity_mps
+        self._rx_ns = rx_ns
+        self._seq += 1
+
+    def read(self) -> Feedback:
+        """The latest sample (one Feedback object per sample: no allocation on a cycle without one)."""
+        fault = self._state is DriveState.FAULT
+        fb = self._feedback
+        if self._feedback_seq != self._seq or fb.fault != fault:
+            fb = Feedback(self._position_m, self._velocity_mps, self._rx_ns, self._seq, fault)
+            self._feedback = fb
+            self._feedback_seq = self._seq
+        return fb
+
+    # --- cyclic ------------------------------------------------------------------------------------
+    def _clamp(self, u_v: float, per_v: float, limit: float) -> float | None:
+        """u [V] in drive units (``per_v``), clamped to ±``limit`` (counted in
+        :attr:`commands_clamped`); None for a non-finite u, which latches a fault and never reaches
+        the wire."""
+        x = u_v * per_v
+        if -limit <= x <= limit:
+            return x
+        if x != x or math.isinf(u_v):  # NaN / inf: a control-law bug
+            self._latch_fault(f"non-finite command u = {u_v!r} V")
+            return None
+        self.commands_clamped += 1
+        return limit if x > 0 else -limit
+
+    def supervise(self, now_ns: int) -> None:
+        """Heartbeat lost -> FAULT (other faults latch as their frames arrive). Cheap, every cycle."""
+        if self._state is DriveState.UNCONFIGURED or self._state is DriveState.FAULT:
+            return
+        ref = self.last_heartbeat_ns if self.last_heartbeat_ns is not None else self._supervise_from_ns
+        if ref is not None and now_ns - ref > self.heartbeat_timeout_ns:
+            self._latch_fault(f"heartbeat lost: none for {(now_ns - ref) / 1e6:.0f} ms "
+                              f"(timeout {self.heartbeat_timeout_ns / 1e6:.0f} ms)")
+
+    # --- stopping ----------------------------------------------------------------------------------
+    def _suppressing(self, fn: Callable[[], object]) -> None:
+        """Run a stopping step; a failure (the bus gone) is counted, never raised: every exit path
+        must go on to disable the other drives."""
+        try:
+            fn()
+        except (RmtcError, can.CanError, OSError) as exc:
+            self.suppressed_errors += 1
+            self.last_suppressed_error = str(exc)

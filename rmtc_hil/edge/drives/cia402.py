@@ -33,7 +33,6 @@ send their own SYNC after their RPDO (synchronous RPDOs take effect only on SYNC
 from __future__ import annotations
 
 import contextlib
-import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -47,9 +46,9 @@ from rmtc_hil.config.resources import default_eds_path
 from rmtc_hil.core.protocol import cia402 as co
 from rmtc_hil.core.protocol.cia402 import DEVICE_PROFILE_402, emcy_text
 from rmtc_hil.core.protocol.scaling import AxisScaling
-from rmtc_hil.edge.drives.base import DriveState, Feedback
+from rmtc_hil.edge.drives.base import DriveBase, DriveState
 from rmtc_hil.edge.transport import CanTransport
-from rmtc_hil.errors import BusError, DriveError, DriveFault, ProtocolError, RmtcError, TimeoutError_
+from rmtc_hil.errors import BusError, DriveError, DriveFault, ProtocolError, TimeoutError_
 
 DEFAULT_EDS = default_eds_path()
 _ENABLE_STEP_S = 0.005  #: enable/clear_fault: one SYNC + wait for the TPDO at most this long
@@ -169,7 +168,7 @@ class Cia402Master:
             self._next_heartbeat_ns = None  # the loop's transport takes over right away
 
 
-class Cia402Drive:
+class Cia402Drive(DriveBase):
     """One CiA 402 node in CST (see the module docstring). Implements ``base.Drive``."""
 
     def __init__(
@@ -183,13 +182,10 @@ class Cia402Drive:
         *,
         now_ns: Callable[[], int] | None = None,
     ) -> None:
-        self.name = name
-        self.node_id = co.check_node_id(node_id)
-        self.transport = transport
-        self.scaling = scaling
-        self.master = master
         self.options = options or Cia402Options()
-        self.now_ns = now_ns or transport.now_ns
+        super().__init__(name, co.check_node_id(node_id), transport, scaling,
+                         heartbeat_timeout_s=self.options.heartbeat_timeout_s, now_ns=now_ns)
+        self.master = master
         self.tpdo1_cob = co.cob_id(co.FrameKind.TPDO1, node_id)
         self.rpdo1_cob = co.cob_id(co.FrameKind.RPDO1, node_id)
         self.emcy_cob = co.cob_id(co.FrameKind.EMCY, node_id)
@@ -200,42 +196,20 @@ class Cia402Drive:
         self._permille_per_v = scaling.torque_nm_per_v * 1000.0 / scaling.rated_torque_nm
         self._max_permille = scaling.max_torque_permille
         self._rpdo_buf = bytearray(co.RPDO1_DLC)
-        self._state = DriveState.UNCONFIGURED
-        self._fault_reason: str | None = None
-        self.cleared_at_start: str | None = None
         self._fault_before_start: str | None = None  #: set by configure(): the drive was faulted already
         # latest drive-side information
         self.statusword: int | None = None
         self.nmt_state: co.NmtState | None = None
-        self.last_heartbeat_ns: int | None = None
         self.last_emcy: co.Emcy | None = None
-        self._position_m = 0.0
-        self._rx_ns = 0
-        self._seq = 0
-        self._feedback = Feedback(0.0, None, 0, 0, False)
-        self._feedback_seq = -1
         self._controlword = int(co.Controlword.DISABLE_VOLTAGE)
         self._hold_controlword = int(co.Controlword.DISABLE_VOLTAGE)
-        self._supervise_from_ns: int | None = None
         # last command (for telemetry) and counters
         self.command_permille = 0
-        self.commands_clamped = 0
         self.sdo_frames_ignored = 0
-        self.suppressed_errors = 0
-        self.last_suppressed_error: str | None = None
         self.emcy_count = 0
-        for cob in self.arbitration_ids():
-            transport.register(cob, self.on_frame)
+        self._register()
 
     # --- Drive protocol: state -------------------------------------------------------------------
-    @property
-    def state(self) -> DriveState:
-        return self._state
-
-    @property
-    def fault_reason(self) -> str | None:
-        return self._fault_reason
-
     @property
     def cia402_state(self) -> co.Cia402State | None:
         """The drive's device-control state from the latest statusword (None before the first TPDO)."""
@@ -249,11 +223,8 @@ class Cia402Drive:
     def arbitration_ids(self) -> tuple[int, ...]:
         return (self.tpdo1_cob, self.emcy_cob, self.heartbeat_cob, self.sdo_tx_cob, self.sdo_rx_cob)
 
-    def _latch_fault(self, reason: str) -> None:
-        if self._state is not DriveState.FAULT:
-            self._state = DriveState.FAULT
-            self._fault_reason = f"{self.name} (node {self.node_id}): {reason}"
-        self._hold_controlword = int(co.Controlword.DISABLE_VOLTAGE)
+    def _on_fault(self) -> None:
+        self._hold_controlword = int(co.Controlword.DISABLE_VOLTAGE)  # the power stage stays off
 
     # --- frames ----------------------------------------------------------------------------------
     def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
@@ -268,9 +239,7 @@ class Cia402Drive:
         if arbitration_id == self.tpdo1_cob:
             sw, counts = co.decode_tpdo1(data)
             self.statusword = sw
-            self._position_m = counts * self._m_per_count
-            self._rx_ns = timestamp_ns
-            self._seq += 1
+            self._new_sample(counts * self._m_per_count, None, timestamp_ns)
             if sw & co.SW_FAULT:
                 if self._state is not DriveState.FAULT:
                     self._latch_fault(f"statusword fault bit set (0x{sw:04X}){self._emcy_suffix()}")
@@ -523,28 +492,15 @@ class Cia402Drive:
     def begin_cycle(self, now_ns: int) -> None:
         """Nothing per drive: the bus owner sends SYNC through :class:`Cia402Master`."""
 
-    def read(self) -> Feedback:
-        fault = self._state is DriveState.FAULT
-        fb = self._feedback
-        if self._feedback_seq != self._seq or fb.fault != fault:
-            fb = Feedback(self._position_m, None, self._rx_ns, self._seq, fault)
-            self._feedback = fb
-            self._feedback_seq = self._seq
-        return fb
-
     def write(self, u_v: float, now_ns: int) -> None:
         """RPDO1: enable operation + torque ‰ of u (clamped to 0x6072); zero torque unless ENABLED."""
         st = self._state
         if st is DriveState.ENABLED:
-            p = u_v * self._permille_per_v
-            m = self._max_permille
-            if not -m <= p <= m:
-                if p != p or math.isinf(u_v):  # NaN / inf: a control-law bug; never on the wire
-                    self._latch_fault(f"non-finite command u = {u_v!r} V")
-                    self._send_rpdo(self._hold_controlword, 0)
-                    return
-                self.commands_clamped += 1
-                p = m if p > 0 else -m
+            p = self._clamp(u_v, self._permille_per_v, self._max_permille)
+            if p is None:  # non-finite: latched, never on the wire
+                self.command_permille = 0
+                self._send_rpdo(self._hold_controlword, 0)
+                return
             pm = round(p)
             self.command_permille = pm
             self._send_rpdo(int(co.Controlword.ENABLE_OPERATION), pm)
@@ -557,25 +513,15 @@ class Cia402Drive:
         co.pack_rpdo1_into(self._rpdo_buf, controlword, permille, self._max_permille)
         return self.transport.send(self.rpdo1_cob, bytes(self._rpdo_buf))
 
-    def supervise(self, now_ns: int) -> None:
-        """Heartbeat timeout -> FAULT. (The status-word fault bit and EMCY latch in on_frame.)"""
-        if self._state in (DriveState.UNCONFIGURED, DriveState.FAULT):
-            return
-        ref = self.last_heartbeat_ns if self.last_heartbeat_ns is not None else self._supervise_from_ns
-        if ref is not None and now_ns - ref > self.options.heartbeat_timeout_s * 1e9:
-            age_ms = (now_ns - ref) / 1e6
-            self._latch_fault(
-                f"heartbeat lost: none for {age_ms:.0f} ms (timeout {self.options.heartbeat_timeout_s * 1e3:.0f} ms)"
-            )
+    # (supervise: DriveBase's heartbeat check; the status-word fault bit and EMCY latch in on_frame)
 
     # --- stopping ---------------------------------------------------------------------------------
     def _safe_send(self, controlword: int) -> None:
-        try:
+        def send() -> None:
             self._send_rpdo(controlword, 0)
             self.master.send_sync()
-        except (RmtcError, can.CanError, OSError) as exc:
-            self.suppressed_errors += 1
-            self.last_suppressed_error = str(exc)
+
+        self._suppressing(send)
 
     def quick_stop(self) -> None:
         """Controlword quick stop (0x605A decides the ramp), zero torque. Never raises."""

@@ -32,18 +32,15 @@ Set_Axis_State(IDLE) (in torque mode ODrive has no controlled ramp: the axis coa
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
-
-import can
 
 from rmtc_hil.core.protocol import odrive as od
 from rmtc_hil.core.protocol.odrive import OdriveFirmware, odrive_error_text
 from rmtc_hil.core.protocol.scaling import AxisScaling
-from rmtc_hil.edge.drives.base import DriveState, Feedback
+from rmtc_hil.edge.drives.base import DriveBase, DriveState
 from rmtc_hil.edge.transport import CanTransport
-from rmtc_hil.errors import DriveError, DriveFault, RmtcError, TimeoutError_
+from rmtc_hil.errors import DriveError, DriveFault, TimeoutError_
 
 _STEP_S = 0.005  #: enable/clear_fault: feed the watchdog and re-check this often
 
@@ -65,7 +62,7 @@ def _healthy(hb: od.AnyHeartbeat) -> bool:
     return True
 
 
-class ODriveDrive:
+class ODriveDrive(DriveBase):
     """One ODrive axis (see the module docstring)."""
 
     def __init__(
@@ -78,12 +75,9 @@ class ODriveDrive:
         *,
         now_ns: Callable[[], int] | None = None,
     ) -> None:
-        self.name = name
-        self.node_id = od.check_node_id(node_id)
-        self.transport = transport
-        self.scaling = scaling
         self.options = options or ODriveOptions()
-        self.now_ns = now_ns or transport.now_ns
+        super().__init__(name, od.check_node_id(node_id), transport, scaling,
+                         heartbeat_timeout_s=self.options.heartbeat_timeout_s, now_ns=now_ns)
         self.firmware = od.firmware_spec(self.options.firmware).firmware
         fw = self.firmware
         aid = od.arbitration_id
@@ -98,11 +92,7 @@ class ODriveDrive:
         self._nm_per_v = scaling.torque_nm_per_v
         self._max_nm = scaling.max_torque_nm
         self._torque_buf = bytearray(4)
-        self._state = DriveState.UNCONFIGURED
-        self._fault_reason: str | None = None
-        self.cleared_at_start: str | None = None
         self.heartbeat: od.AnyHeartbeat | None = None
-        self.last_heartbeat_ns: int | None = None
         self.heartbeat_seq = 0
         self.torques: od.Torques | None = None
         self.error: od.Error | None = None
@@ -110,29 +100,11 @@ class ODriveDrive:
         self.motor_error: od.MotorErrorReport | None = None
         self.encoder_error: od.EncoderErrorReport | None = None
         self.controller_error: od.ControllerErrorReport | None = None
-        self._position_m = 0.0
         self._velocity_mps = 0.0
-        self._rx_ns = 0
-        self._seq = 0
-        self._feedback = Feedback(0.0, None, 0, 0, False)
-        self._feedback_seq = -1
-        self._supervise_from_ns: int | None = None
         self.command_torque_nm = 0.0
-        self.commands_clamped = 0
-        self.suppressed_errors = 0
-        self.last_suppressed_error: str | None = None
-        for a in self.arbitration_ids():
-            transport.register(a, self.on_frame)
+        self._register()
 
     # --- state ---------------------------------------------------------------------------------
-    @property
-    def state(self) -> DriveState:
-        return self._state
-
-    @property
-    def fault_reason(self) -> str | None:
-        return self._fault_reason
-
     @property
     def axis_state(self) -> od.AxisState | None:
         return self.heartbeat.axis_state if self.heartbeat is not None else None
@@ -143,19 +115,14 @@ class ODriveDrive:
     def _error_text(self, bits: int) -> str:
         return odrive_error_text(bits, self.firmware)
 
-    def _latch_fault(self, reason: str) -> None:
-        if self._state is not DriveState.FAULT:
-            self._state = DriveState.FAULT
-            self._fault_reason = f"{self.name} (ODrive node {self.node_id}, firmware {self.firmware.label}): {reason}"
+    def _describe(self) -> str:
+        return f"{self.name} (ODrive node {self.node_id}, firmware {self.firmware.label})"
 
     # --- frames ----------------------------------------------------------------------------------
     def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
         if arbitration_id == self.encoder_id:
             pos, vel = od.unpack_encoder_estimates(data)
-            self._position_m = pos * self._m_per_turn
-            self._velocity_mps = vel * self._m_per_turn
-            self._rx_ns = timestamp_ns
-            self._seq += 1
+            self._new_sample(pos * self._m_per_turn, vel * self._m_per_turn, timestamp_ns)
             return
         _, msg = od.decode(arbitration_id, data, firmware=self.firmware)
         if isinstance(msg, od.Heartbeat | od.Heartbeat05):
@@ -262,15 +229,6 @@ class ODriveDrive:
     def begin_cycle(self, now_ns: int) -> None:
         """Nothing: the axis streams its encoder estimates on its own timer."""
 
-    def read(self) -> Feedback:
-        fault = self._state is DriveState.FAULT
-        fb = self._feedback
-        if self._feedback_seq != self._seq or fb.fault != fault:
-            fb = Feedback(self._position_m, self._velocity_mps, self._rx_ns, self._seq, fault)
-            self._feedback = fb
-            self._feedback_seq = self._seq
-        return fb
-
     def _send_torque(self, torque_nm: float) -> bool:
         od.pack_set_input_torque_into(self._torque_buf, torque_nm, self._max_nm)
         return self.transport.send(self.input_torque_id, bytes(self._torque_buf))
@@ -278,46 +236,27 @@ class ODriveDrive:
     def write(self, u_v: float, now_ns: int) -> None:
         """Set_Input_Torque (N·m of u, clamped to max_torque_nm); 0 N·m unless ENABLED."""
         if self._state is DriveState.ENABLED:
-            t = u_v * self._nm_per_v
-            m = self._max_nm
-            if not -m <= t <= m:
-                if t != t or math.isinf(u_v):
-                    self._latch_fault(f"non-finite command u = {u_v!r} V")
-                    self.command_torque_nm = 0.0
-                    self._send_torque(0.0)
-                    return
-                self.commands_clamped += 1
-                t = m if t > 0 else -m
+            t = self._clamp(u_v, self._nm_per_v, self._max_nm)
+            if t is None:  # non-finite: latched, never on the wire
+                self.command_torque_nm = 0.0
+                self._send_torque(0.0)
+                return
             self.command_torque_nm = t
             self._send_torque(t)
         elif self._state is not DriveState.UNCONFIGURED:
             self.command_torque_nm = 0.0
             self._send_torque(0.0)
 
-    def supervise(self, now_ns: int) -> None:
-        if self._state in (DriveState.UNCONFIGURED, DriveState.FAULT):
-            return
-        ref = self.last_heartbeat_ns if self.last_heartbeat_ns is not None else self._supervise_from_ns
-        if ref is not None and now_ns - ref > self.options.heartbeat_timeout_s * 1e9:
-            self._latch_fault(
-                f"heartbeat lost: none for {(now_ns - ref) / 1e6:.0f} ms "
-                f"(timeout {self.options.heartbeat_timeout_s * 1e3:.0f} ms)"
-            )
+    # (supervise: DriveBase's heartbeat check; axis errors latch in on_frame)
 
     # --- stopping ---------------------------------------------------------------------------------
-    def _safe(self, fn: Callable[[], object]) -> None:
-        try:
-            fn()
-        except (RmtcError, can.CanError, OSError) as exc:
-            self.suppressed_errors += 1
-            self.last_suppressed_error = str(exc)
 
     def _stop(self) -> None:
         self.command_torque_nm = 0.0
         if self._state is DriveState.UNCONFIGURED:
             return
-        self._safe(lambda: self._send_torque(0.0))
-        self._safe(lambda: self._send(od.SetAxisState(od.AxisState.IDLE)))
+        self._suppressing(lambda: self._send_torque(0.0))
+        self._suppressing(lambda: self._send(od.SetAxisState(od.AxisState.IDLE)))
         if self._state is not DriveState.FAULT:
             self._state = DriveState.DISABLED
 
@@ -331,7 +270,7 @@ class ODriveDrive:
 
     def estop(self) -> None:
         """Estop frame: the axis disarms and latches ESTOP_REQUESTED; we latch FAULT. Never raises."""
-        self._safe(lambda: self._send(od.Estop()))
+        self._suppressing(lambda: self._send(od.Estop()))
         if self._state is not DriveState.UNCONFIGURED:
             self._latch_fault("estop requested by the master")
 
