@@ -110,3 +110,41 @@ def test_the_period_is_loop_period_s_alone(tmp_path: Path) -> None:
         with pytest.raises(ConfigError) as exc:
             load_system(p)
         assert str(exc.value).startswith(f"{p}: {section}.{key}: ") and why in str(exc.value), str(exc.value)
+
+
+@pytest.mark.parametrize(
+    ("patch", "key", "fragment"),
+    [
+        ({"control": {"gains": {"u_max_v": 1.5}}}, "control",
+         "gains.u_max_v 1.5 V is above the supervisor's clamp safety.coarse.u_max_v 1.3 V"),
+        ({"control": {"u_plan_v": 1.31}}, "control", "u_plan_v 1.31 V is above gains.u_max_v 1.3 V"),
+        ({"control": {"fine": {"gains": {"u_max_v": 2.0}}}}, "control",
+         "fine.gains.u_max_v 2.0 V is above the supervisor's clamp safety.fine.u_max_v 1.3 V"),
+        ({"drives": {"axes": [{"name": "coarse", "node_id": 1, "software_limits_m": [-0.1, 0.1]},
+                              {"name": "fine", "node_id": 2}]}}, "drives",
+         "axes[0].software_limits_m [-0.1, 0.1] must contain the supervisor's range [-0.2, 0.2] m"),
+        ({"safety": {"coarse": {"u_max_v": 12.0}}}, "safety.coarse.u_max_v",
+         "12.0 V is 2.293 N·m at torque_nm_per_v 0.1911, above the drive's max_torque_nm 1.911 N·m"),
+    ],
+)
+def test_limits_nest_law_supervisor_drive(tmp_path: Path, patch: dict, key: str, fragment: str) -> None:
+    """One clamp per stage (safety.*): the law saturates at it or below, the plan below the law, the
+    drive's own software limit outside it and its torque limit above it — each checked at load."""
+    import yaml
+
+    from rmtc_hil.config.resources import packaged_config
+    from rmtc_hil.config.system import load_system
+
+    def merge(base: dict, extra: dict) -> dict:
+        out = dict(base)
+        for k, v in extra.items():
+            out[k] = merge(out.get(k, {}), v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        return out
+
+    demo = yaml.safe_load(packaged_config("demo").read_text(encoding="utf-8"))
+    p = tmp_path / "d.yaml"
+    p.write_text(yaml.safe_dump(merge(demo, patch)), encoding="utf-8")
+    with pytest.raises(ConfigError) as exc:
+        load_system(p)
+    msg = str(exc.value)
+    assert msg.startswith(f"{p}: {key}") and fragment in msg, msg

@@ -129,6 +129,30 @@ class SystemConfig:
     def dual(self) -> bool:
         return self.control.fine is not None
 
+    def _check_limits_nest(self) -> None:
+        """Each limit is one key per stage, in safety: the supervisor clamps with it, the law
+        saturates at it or below, the minimum-time plan below the law, and a drive-side software
+        limit (CiA 402 0x607D) is a second line outside it. The viewer draws the supervisor's."""
+        c, s = self.control, self.safety
+        if c.gains.u_max_v > s.coarse.u_max_v:
+            raise ValueError(f"control: gains.u_max_v {c.gains.u_max_v} V is above the supervisor's clamp "
+                             f"safety.coarse.u_max_v {s.coarse.u_max_v} V: the law must saturate at it or below")
+        if c.u_plan_v > c.gains.u_max_v:
+            raise ValueError(f"control: u_plan_v {c.u_plan_v} V is above gains.u_max_v {c.gains.u_max_v} V: the "
+                             "minimum-time plan must leave the feedback a margin")
+        if c.fine is not None and s.fine is not None and c.fine.gains.u_max_v > s.fine.u_max_v:
+            raise ValueError(f"control: fine.gains.u_max_v {c.fine.gains.u_max_v} V is above the supervisor's "
+                             f"clamp safety.fine.u_max_v {s.fine.u_max_v} V: the law must saturate at it or below")
+        ranges = [(s.coarse.min_position_m, s.coarse.max_position_m)]
+        if self.dual and s.fine is not None:
+            ranges.append((-s.fine.range_m, s.fine.range_m))
+        for i, (axis, (lo, hi)) in enumerate(zip(self.drives.axes, ranges, strict=False)):
+            soft = axis.software_limits_m
+            if soft is not None and not (soft[0] <= lo and hi <= soft[1]):
+                raise ValueError(f"drives: axes[{i}].software_limits_m {list(soft)} must contain the supervisor's "
+                                 f"range [{lo}, {hi}] m (safety.{'coarse' if i == 0 else 'fine'}): the drive's own "
+                                 "limit is a second line outside it, not a tighter one")
+
     def _validate(self) -> None:
         names = [a.name for a in self.drives.axes]
         want = ["coarse", "fine"] if self.dual else ["coarse"]
@@ -154,6 +178,7 @@ class SystemConfig:
                 f"emulator: odrive.firmware {emu.odrive.firmware.value!r} differs from drives.odrive_firmware "
                 f"{self.drives.odrive_firmware.value!r} (the daemon would misread the emulated axes' heartbeats)"
             )
+        self._check_limits_nest()
         # a scripted move outside the limits is an error here, not a move silently dropped at run time
         lo, hi = self.safety.coarse.min_position_m, self.safety.coarse.max_position_m
         for i, x in enumerate(self.script.moves_m):
@@ -164,6 +189,21 @@ class SystemConfig:
         if self.script.random_moves and not (lo <= rlo < rhi <= hi):
             raise ValueError(f"script: random_range_m [{rlo}, {rhi}] m must be an interval inside the coarse limits "
                              f"[{lo}, {hi}] m")
+
+
+def _check_drive_torque(cfg: SystemConfig, file: str) -> None:
+    """The supervisor's |u| clamp must be a torque the drive can apply: else the drive clamps again,
+    silently, and the law's observers are told a command that never reached the motor."""
+    sup = [cfg.safety.coarse.u_max_v] + ([cfg.safety.fine.u_max_v] if cfg.dual and cfg.safety.fine else [])
+    for i, (axis, u_max) in enumerate(zip(cfg.drives.axes, sup, strict=False)):
+        s = cfg.drives.axis_scaling(axis)
+        torque = u_max * s.torque_nm_per_v
+        if torque > s.max_torque_nm * (1 + 1e-9):
+            stage = "coarse" if i == 0 else "fine"
+            raise ConfigError(
+                f"{u_max} V is {torque:.4g} N·m at torque_nm_per_v {s.torque_nm_per_v}, above the drive's "
+                f"max_torque_nm {s.max_torque_nm} N·m (axis {axis.name}): lower it, or raise the axis's max "
+                "torque (scaling table / drives.axes[].max_torque_nm)", file=file, key=f"safety.{stage}.u_max_v")
 
 
 def load_system(path: str | Path, bus: BusOverride | None = None) -> SystemConfig:
@@ -188,6 +228,7 @@ def load_system(path: str | Path, bus: BusOverride | None = None) -> SystemConfi
             emu, scaling_table=rebase(emu.scaling_table, base),
             cia402=dataclasses.replace(emu.cia402, eds=rebase(emu.cia402.eds, base))))
     cfg.drives.check_files(str(path))
+    _check_drive_torque(cfg, str(path))
     return cfg
 
 
