@@ -3,12 +3,16 @@
 Each command's implementation lives in ``rmtc_hil.app.<module>`` as ``run(args) -> int`` and is
 imported lazily, so ``rmtc-hil trajectory`` does not pay for importing rerun or python-can.
 Any :class:`~rmtc_hil.errors.RmtcError` becomes a one-line message on stderr and a non-zero exit.
+
+A command's result goes to stdout; its diagnostics go through :mod:`logging` to stderr
+(:mod:`rmtc_hil.logs`), at the level of ``-v``/``-q`` (given before or after the command).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import math
 import sys
 import threading
@@ -16,6 +20,10 @@ from collections.abc import Callable, Sequence
 
 from rmtc_hil import __version__
 from rmtc_hil.errors import RmtcError, StopRequested
+from rmtc_hil.logs import Verbosity
+from rmtc_hil.logs import configure as configure_logging
+
+log = logging.getLogger(__name__)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -147,9 +155,33 @@ def _add_bus(p: argparse.ArgumentParser) -> None:
                    help="nominal bitrate; socketcan's is the kernel's (ip link): checked, a warning if it differs")
 
 
+def _add_verbosity(p: argparse.ArgumentParser, *, after_command: bool) -> None:
+    """``-v``/``-q`` (counted); after the command they count into ``verbose_after``/``quiet_after``
+    (absent unless given), which :func:`verbosity_of` adds to the top-level counts."""
+    suffix = "_after" if after_command else ""
+    default: object = argparse.SUPPRESS if after_command else 0
+    p.add_argument("-v", "--verbose", action="count", dest="verbose" + suffix, default=default,
+                   help="more diagnostics on stderr: debug lines, canopen's log")
+    p.add_argument("-q", "--quiet", action="count", dest="quiet" + suffix, default=default,
+                   help="fewer diagnostics: warnings and errors only (-qq: errors only)")
+
+
+def verbosity_of(args: argparse.Namespace) -> Verbosity:
+    verbose = getattr(args, "verbose", 0) + getattr(args, "verbose_after", 0)
+    quiet = getattr(args, "quiet", 0) + getattr(args, "quiet_after", 0)
+    return Verbosity.from_counts(verbose, quiet)
+
+
+def _finish_subparsers(sub: argparse._SubParsersAction) -> None:
+    """Every command: ``-v``/``-q`` after it too."""
+    for sp in sub.choices.values():
+        _add_verbosity(sp, after_command=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rmtc-hil", description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="version", version=f"rmtc-hil {__version__}")
+    _add_verbosity(parser, after_command=False)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
@@ -263,6 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", default=None, metavar="NAME", help="a packaged config name, e.g. paper/case3")
     p.add_argument("--json", action="store_true", help="list: one JSON object (names, files, summaries)")
     p.set_defaults(module="configs")
+    _finish_subparsers(sub)
     return parser
 
 
@@ -289,7 +322,17 @@ def _main(argv: Sequence[str] | None) -> int:
     except KeyboardInterrupt:
         print("rmtc-hil: interrupted", file=sys.stderr)
         return 130
+    restore_logging = configure_logging(verbosity_of(args), args.command)
     try:
+        return _run(args)
+    finally:
+        restore_logging()
+
+
+def _run(args: argparse.Namespace) -> int:
+    # the lines below are the command's outcome when it fails: printed at every verbosity (even -qq)
+    try:
+        log.debug("rmtc-hil %s (Python %s): %s", __version__, sys.version.split()[0], args.command)
         module = importlib.import_module(f"rmtc_hil.app.{args.module}")
         rc: int = module.run(args)
         return rc

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import random
 import signal
@@ -242,17 +243,18 @@ def test_signal_stops_a_running_loop() -> None:
     assert res.stop_reason == "SIGTERM" and res.cycles < 1000
 
 
-def test_rt_failures_are_warnings_not_errors(capsys: pytest.CaptureFixture[str]) -> None:
-    """An impossible CPU and an impossible priority give warnings; the process carries on."""
+def test_rt_failures_are_warnings_not_errors(caplog: pytest.LogCaptureFixture) -> None:
+    """An impossible CPU and an impossible priority give warnings (logged); the process carries on."""
     old_aff = os.sched_getaffinity(0)
     old_pol = os.sched_getscheduler(0)
     old_param = os.sched_getparam(0)
     try:
-        rep = configure_realtime(priority=1000, cpu=10_000, lock_memory=False, gil_switch_interval_s=None)
+        with caplog.at_level(logging.WARNING, logger="rmtc_hil.edge.rt"):
+            rep = configure_realtime(priority=1000, cpu=10_000, lock_memory=False, gil_switch_interval_s=None)
         assert rep.requested and rep.sched_fifo_priority is None and rep.cpus is None
         assert len(rep.warnings) == 2
-        err = capsys.readouterr().err
-        assert err.count("WARNING: real-time") == 2
+        logged = [(r.name, r.levelno, r.getMessage()) for r in caplog.records]
+        assert logged == [("rmtc_hil.edge.rt", logging.WARNING, f"real-time: {w}") for w in rep.warnings]
         off = configure_from(RtConfig(enabled=False))
         assert not off.requested and off.line().endswith("(--no-rt)")
         assert off.to_dict()["warnings"] == []

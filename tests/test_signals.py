@@ -42,7 +42,7 @@ def _wait_for_control_line(proc: subprocess.Popen[str]) -> str:
         if not line:
             break
         seen += line
-        if line.startswith("control:"):
+        if line.startswith("rmtc-hil ") and ": control: " in line:  # `rmtc-hil run: control: ...`
             return seen
     raise AssertionError(f"no control line: {seen[-2000:]}")
 

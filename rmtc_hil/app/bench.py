@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import os
 import platform
 import tempfile
@@ -20,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from rmtc_hil.app.compose import build_system, control_timing
-from rmtc_hil.app.output import info, print_json
+from rmtc_hil.app.output import print_json
 from rmtc_hil.config.drives import DriveProtocol
 from rmtc_hil.config.system import load_system, packaged_config
 from rmtc_hil.core.protocol.busload import Stuffing, bus_load, cia402_cycle_frames, odrive_cycle_frames
@@ -28,6 +29,8 @@ from rmtc_hil.edge.loop import measure_floor
 from rmtc_hil.edge.telemetry import standard_channels
 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
 from rmtc_hil.errors import UsageError
+
+log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,8 +48,9 @@ def run(args: argparse.Namespace) -> int:
         with tempfile.NamedTemporaryFile(suffix=".rrd", delete=False) as fh:
             rrd_tmp = fh
         sink = ProcessRerunSink(standard_channels(cfg.dual), rrd_path=rrd_tmp.name)
-    info(f"rmtc-hil bench: {seconds:g} s, {cfg.drives.protocol.value}, {len(cfg.drives.axes)} axes, "
-         f"pacing {cfg.loop.pacing.value}, sink {args.sink}")
+    log.debug("config %s", path)
+    log.info("%g s, %s, %d axes, pacing %s, sink %s", seconds, cfg.drives.protocol.value, len(cfg.drives.axes),
+             cfg.loop.pacing.value, args.sink)
     cpu0, wall0 = time.process_time(), time.perf_counter()
     with build_system(cfg, sink=sink, source="bench") as system:
         d = system.daemon
@@ -107,8 +111,7 @@ def run(args: argparse.Namespace) -> int:
         out["rrd_bytes"] = Path(rrd_tmp.name).stat().st_size
         os.unlink(rrd_tmp.name)
     if args.floor:
-        info(f"rmtc-hil bench: measuring the loop floor ({seconds:g} s, pacing {cfg.loop.pacing.value}, "
-             "empty cycle body)")
+        log.info("measuring the loop floor (%g s, pacing %s, empty cycle body)", seconds, cfg.loop.pacing.value)
         floor = measure_floor(seconds, cfg.loop)
         out["floor"] = floor
         fp99 = floor.get("lateness_p99_s")
@@ -125,3 +128,4 @@ def run(args: argparse.Namespace) -> int:
             + f" µs, compute p99 {1e6 * (out['compute_p99_s'] or 0):.0f} µs, CPU {out['cpu_fraction']:.2f}"
         )
     return 0 if summary["faults"] == 0 else 1
+

@@ -13,7 +13,6 @@ import contextlib
 import dataclasses
 import datetime
 import platform
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -375,6 +374,3 @@ def _script_targets(cfg: SystemConfig) -> list[float]:
 def wall_clock_s() -> float:
     return time.monotonic()
 
-
-def eprint(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import time
 
 from rmtc_hil.app.compose import build_system
-from rmtc_hil.app.output import info, print_json
+from rmtc_hil.app.output import print_json
 from rmtc_hil.config.system import load_system, packaged_config
+
+log = logging.getLogger(__name__)
 
 #: with --loop --duration D: the run may go on for up to this long after D, for the last move to settle
 LOOP_GRACE_S = 10.0
@@ -18,7 +21,7 @@ def run(args: argparse.Namespace) -> int:
     path = args.config if args.config is not None else str(packaged_config("demo.yaml"))
     cfg = load_system(path)
     if cfg.emulator is None:
-        info(f"rmtc-hil demo: {path} has no emulator section; demo needs one")
+        log.error("%s has no emulator section; demo needs one", path)
         return 2
     if args.duration is not None:
         cfg = dataclasses.replace(cfg, script=dataclasses.replace(cfg.script, duration_s=args.duration))
@@ -28,11 +31,12 @@ def run(args: argparse.Namespace) -> int:
     s = cfg.script
     plan = (f"{n_moves} moves" if not s.loop else
             f"{n_moves} moves over and over, " + (f"for {s.duration_s:g} s" if s.duration_s else "until Ctrl-C"))
-    info(f"rmtc-hil demo: {cfg.drives.protocol.value} dual stage on virtual bus {cfg.drives.bus.channel!r}, {plan}")
+    log.debug("config %s", path)
+    log.info("%s dual stage on virtual bus %r, %s", cfg.drives.protocol.value, cfg.drives.bus.channel, plan)
     t0 = time.monotonic()
     with build_system(cfg, rrd=args.rrd, viewer=args.viewer, connect=args.connect, source="demo",
                       clear_faults=args.clear_faults) as system:
-        info(system.control_line())
+        log.info("%s", system.control_line())
         d = system.daemon
         d.finish_script()  # end when the scripted moves are done
         d.stop_on_fault = True

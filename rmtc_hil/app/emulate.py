@@ -1,8 +1,9 @@
 """``rmtc-hil emulate CONFIG [--interface I] [--channel C] [--duration S]``: the plant emulator.
 
 Runs the configured drives on the bus until SIGINT/SIGTERM or ``--duration`` seconds, then prints
-one summary line on stderr (nothing on stdout). Exit 0 on a normal stop; a bus that cannot be
-opened or a bad config is a one-line error (BusError / ConfigError) from the CLI.
+one summary line on stderr (nothing on stdout; the summary is printed at every verbosity). Exit 0
+on a normal stop; a bus that cannot be opened or a bad config is a one-line error (BusError /
+ConfigError) from the CLI.
 
 Run-time fault injection: SIGUSR1 faults every drive (EMCY on CiA 402, an axis error on ODrive),
 SIGUSR2 adds a one-sample encoder glitch of 100 µm on every stage.
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import signal
 import sys
 import threading
@@ -26,6 +28,8 @@ from rmtc_hil.edge.emulator.emulator import Emulator
 from rmtc_hil.edge.telemetry import Channels, TelemetrySink
 
 _SIGNAL_GLITCH_M = 1e-4
+
+log = logging.getLogger(__name__)
 
 
 EMULATOR_CHANNELS = ("position_m", "measured_m", "velocity_mps", "u_v", "friction_v")
@@ -89,9 +93,8 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     previous.update({s: signal.signal(s, on_fault) for s in (signal.SIGUSR1, signal.SIGUSR2)})
-    print(f"rmtc-hil emulate: {len(config.stages)} {config.family.value} drive(s) on "
-          f"{config.bus.interface}:{config.bus.channel}, "
-          f"{config.clock.value} clock", file=sys.stderr, flush=True)
+    log.info("%d %s drive(s) on %s:%s, %s clock", len(config.stages), config.family.value, config.bus.interface,
+             config.bus.channel, config.clock.value)
     try:
         _loop(emu, stop, args.duration, requests)
     finally:

@@ -21,6 +21,7 @@ import argparse
 import contextlib
 import csv
 import datetime
+import logging
 import math
 import sys
 import time
@@ -32,7 +33,7 @@ from typing import Any, TextIO
 import numpy as np
 import yaml
 
-from rmtc_hil.app.output import info, print_json
+from rmtc_hil.app.output import print_json
 from rmtc_hil.core.excitation import (
     ExcitationController,
     ExcitationLimits,
@@ -53,6 +54,8 @@ from rmtc_hil.errors import IdentificationError, RmtcError, SafetyTrip, UsageErr
 
 NS = 1_000_000_000
 DEFAULT_SECONDS = 20.0
+
+log = logging.getLogger(__name__)
 
 
 # ------------------------------------------------------------------------------------ progress
@@ -227,7 +230,7 @@ def fit_all(
             warnings.simplefilter("always", IdentificationWarning)
             out[name] = identify(rec, options)
         for w in caught:
-            info(f"rmtc-hil identify: warning: {w.message}")
+            log.warning("%s", w.message)
     return out
 
 
@@ -571,6 +574,8 @@ def excite_stage(
             n, lim, _ = _stage_setup(cfg, d.name, d.read().position_m, None)
             holds[d.name] = HoldPd(n, lim.u_max_v, period)
     n_cycles = math.floor(plan.total_s / period + 1e-9)
+    log.info("%s: %.1f s of excitation, |u| <= %.3g V, within ±%.3g m of %.6g m", stage, n_cycles * period,
+             limits.u_max_v, (limits.travel_m[1] - limits.travel_m[0]) / 2, position)
     bar = Progress(f"identify {stage}")
     loop = FixedRateLoop.from_config(lambda k, t: None, cfg.loop)
     exp = BusExperiment(

@@ -1,11 +1,21 @@
-"""Shared output helpers for commands: one JSON object on stdout, progress on stderr."""
+"""Shared output helpers for commands: a command's result on stdout (one JSON object with ``--json``).
+
+Diagnostics (start-up notes, warnings, progress notes) are not output: they go through
+``logging.getLogger(__name__)`` to stderr (:mod:`rmtc_hil.logs`), progress bars through
+:mod:`rmtc_hil.app.progress`.
+"""
 
 from __future__ import annotations
 
 import json
+import logging
 import math
+import re
 import sys
 from typing import Any
+
+_log = logging.getLogger(__name__)
+_PREFIX = re.compile(r"^rmtc-hil(?: [\w-]+)?: ")
 
 
 def _clean(obj: Any) -> Any:
@@ -28,5 +38,7 @@ def print_json(obj: dict[str, Any]) -> None:
 
 
 def info(message: str) -> None:
-    """A progress or log line for humans, on stderr."""
-    print(message, file=sys.stderr, flush=True)
+    """A diagnostic line at INFO (kept for callers written before logging: new code uses
+    ``logging.getLogger(__name__).info``). A leading ``rmtc-hil <command>: `` is dropped: the
+    handler puts the command in front of every line."""
+    _log.info("%s", _PREFIX.sub("", message, count=1))

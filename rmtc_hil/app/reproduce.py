@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 from pathlib import Path
 from typing import Any
 
-from rmtc_hil.app.output import info
 from rmtc_hil.app.plots import save
 from rmtc_hil.app.report import FULL_SEEDS, QUICK_SEEDS, build_report, figures, render_markdown, results_json
 from rmtc_hil.errors import UsageError
+
+log = logging.getLogger(__name__)
 
 REPORT_NAME = "README.md"
 REPORT_TITLE = "# Reproduction of the paper's simulation section"  #: the report's first line
@@ -55,7 +57,9 @@ def write_report(out: str | Path, *, quick: bool = False) -> Path:
     elif any(out_dir.iterdir()):  # a directory with other things in it (`--out /`, `--out ~`)
         raise UsageError(f"--out: {out_dir} is not empty and holds no reproduce report; choose an empty or new "
                          "directory")
-    rep = build_report(QUICK_SEEDS if quick else FULL_SEEDS, quick=quick, progress=lambda m: info(f"reproduce: {m}"))
+    n_seeds = QUICK_SEEDS if quick else FULL_SEEDS
+    log.debug("%d seeds, into %s", n_seeds, out_dir)
+    rep = build_report(n_seeds, quick=quick, progress=lambda m: log.info("%s", m))
     for name, fig in figures(rep).items():
         save(fig, out_dir / name)
     path = out_dir / REPORT_NAME
@@ -66,9 +70,9 @@ def write_report(out: str | Path, *, quick: bool = False) -> Path:
     except OSError as exc:
         raise UsageError(f"--out: cannot write into {out_dir}: {exc.strerror or exc}") from None
     failed = [c for c in rep.checks if not c.ok]
-    info(f"reproduce: report written to {path} ({len(rep.checks) - len(failed)}/{len(rep.checks)} checks met)")
+    log.info("report written to %s (%d/%d checks met)", path, len(rep.checks) - len(failed), len(rep.checks))
     for c in failed:
-        info(f"reproduce: NOT met: {c.claim}: {c.measured}")
+        log.warning("NOT met: %s: %s", c.claim, c.measured)
     return path
 
 

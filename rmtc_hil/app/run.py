@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 
 from rmtc_hil.app.compose import build_system, bus_override
-from rmtc_hil.app.output import info
 from rmtc_hil.config.system import load_system, refuse_virtual_without_emulator
 from rmtc_hil.edge.ctl import CtlServer
+
+log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,13 +37,13 @@ def run(args: argparse.Namespace) -> int:
         server.status_extra = system.loop.stats.summary
         system._closers.append(server.close)
         server.ready = True
-        info(f"rmtc-hil run: {cfg.drives.protocol.value} on {cfg.drives.bus.interface.value}:{cfg.drives.bus.channel}, "
-             f"{len(cfg.drives.axes)} axes, control socket {server.path}")
-        info(system.control_line())
+        log.info("%s on %s:%s, %d axes, control socket %s", cfg.drives.protocol.value,
+                 cfg.drives.bus.interface.value, cfg.drives.bus.channel, len(cfg.drives.axes), server.path)
+        log.info("%s", system.control_line())
         if system.rt_report is not None:
-            info(system.rt_report.line())
+            log.info("%s", system.rt_report.line())
         result = system.run(duration_s=args.duration)
         summary = system.daemon.summary()
-    info(f"rmtc-hil run: stopped ({result.stop_reason}) after {result.cycles} cycles, {result.overruns} overruns; "
-         f"{summary['moves_completed']} moves; fault: {summary['fault'] or 'none'}; drives disabled")
+    log.info("stopped (%s) after %d cycles, %d overruns; %d moves; fault: %s; drives disabled", result.stop_reason,
+             result.cycles, result.overruns, summary["moves_completed"], summary["fault"] or "none")
     return 0 if summary["fault"] is None else 1

@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 from typing import Any
 
 import numpy as np
 
-from rmtc_hil.app.output import info, print_json
+from rmtc_hil.app.output import print_json
 from rmtc_hil.config.sim import SimConfig, load_sim_config, with_design
 from rmtc_hil.core.analysis import LoopAnalysis
 from rmtc_hil.core.controllers import ControllerKind
@@ -38,6 +39,8 @@ FloatArray = Any
 METRIC_KEYS = ("settle_time_s", "settle_time_50um_s", "overshoot_m", "rms_tracking_error_m", "final_error_m",
                "max_abs_u_v", "t_f")
 DUAL_KEYS = ("fine_stroke_max_m", "fine_stroke_rms_m", "fine_limit_hits")
+
+log = logging.getLogger(__name__)
 
 
 def parse_controller(text: str) -> ControllerKind:
@@ -290,6 +293,7 @@ def run(args: argparse.Namespace) -> int:
                        getattr(args, "design", None))
     analysis = analyse_scenario(cfg.scenario)
     seeds, statistics = choose_seeds(cfg, args.seed, args.seeds)
+    log.debug("%s: %s, seeds %d…%d", args.config, cfg.scenario.__class__.__name__, seeds[0], seeds[-1])
     if statistics:
         results = run_batch(cfg.scenario, seeds)
         stats = seed_stats(results)
@@ -300,17 +304,17 @@ def run(args: argparse.Namespace) -> int:
         from rmtc_hil.app.plots import run_figure, save
 
         save(run_figure(first), args.plot)
-        info(f"plot (seed {first.seed}) written to {args.plot}")
+        log.info("plot (seed %d) written to %s", first.seed, args.plot)
     if args.rrd or args.viewer or args.connect:
         write_telemetry(first, rrd=args.rrd, viewer=args.viewer, connect=args.connect, name=cfg.name)
         if args.rrd:
-            info(f"recording (seed {first.seed}) written to {args.rrd}")
+            log.info("recording (seed %d) written to %s", first.seed, args.rrd)
     if not args.json:  # after every output succeeded: an error above stays one line
         if cfg.design_summary is not None:
-            info(cfg.design_summary.split("; ")[0])
-            info(f"  rule: {RULE_TEXT}")
+            log.info("%s", cfg.design_summary.split("; ")[0])
+            log.info("rule: %s", RULE_TEXT)
         if analysis is not None:
-            info(f"closed loop on the nominal plant: {analysis.summary()}")
+            log.info("closed loop on the nominal plant: %s", analysis.summary())
     if args.json:
         out = stats_json(stats, analysis) if statistics else result_json(first, analysis)
         out["design"] = cfg.design.value

@@ -1,8 +1,8 @@
 """Real-time set-up of the loop thread: SCHED_FIFO, CPU affinity, mlockall, GIL switch interval.
 
 Each step is tried independently; one that is not permitted (no CAP_SYS_NICE, no RLIMIT_MEMLOCK,
-a CPU outside the allowed set, not Linux) becomes a WARNING in the :class:`RtReport` (printed on
-stderr unless ``quiet``), never an exception. ``RtConfig.enabled = false`` (the ``--no-rt``
+a CPU outside the allowed set, not Linux) becomes a WARNING in the :class:`RtReport` (logged at
+WARNING unless ``quiet``), never an exception. ``RtConfig.enabled = false`` (the ``--no-rt``
 path) touches nothing.
 
 Call :func:`configure_realtime` from the loop thread (the scheduling policy and affinity are
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import logging
 import os
 import sys
 from dataclasses import dataclass, field
@@ -22,6 +23,8 @@ from dataclasses import dataclass, field
 from rmtc_hil.config.daemon import RtConfig
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,7 @@ def configure_realtime(
     report = RtReport(True, prio_got, cpus_got, locked, switch_got, tuple(warnings))
     if not quiet:
         for w in warnings:
-            print(f"rmtc-hil: WARNING: real-time: {w}", file=sys.stderr, flush=True)
+            log.warning("real-time: %s", w)
     return report
 
 

@@ -12,6 +12,7 @@ import atexit
 import contextlib
 import ipaddress
 import json
+import logging
 import math
 import os
 import signal
@@ -59,6 +60,8 @@ from rmtc_hil.edge.telemetry.sink import (
     TelemetrySink,
 )
 from rmtc_hil.errors import TelemetryError
+
+log = logging.getLogger(__name__)
 
 CYCLE_TIMELINE = "cycle"  # sequence: the cycle index k
 MONOTONIC_TIMELINE = "monotonic"  # duration: t_ns minus the first t_ns seen by the sink
@@ -587,8 +590,7 @@ class RerunSink:
                 except Exception as exc:  # e.g. a viewer that went away: one line, the file still closes
                     self.send_errors += 1
                     self.last_error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
-                    print(f"rmtc-hil: telemetry: could not deliver everything: {self.last_error}", file=sys.stderr,
-                          flush=True)
+                    log.warning("telemetry: could not deliver everything: %s", self.last_error)
                 finally:
                     self.rec.disconnect()  # closes the file sink, writes the footer
             with contextlib.suppress(Exception):  # interpreter shutting down
