@@ -6,6 +6,7 @@ overruns, compute time (read → compute → write), encoder-frame → torque-fr
 CPU use. ``--floor`` also measures this machine's floor in the same invocation, right after: the
 daemon's own loop (:func:`rmtc_hil.edge.loop.measure_floor`, same period, pacing and real-time
 settings, in the same thread) with an empty body, and reports both side by side with the ratios.
+On a terminal, a progress bar of the seconds elapsed (updated by a helper thread off the loop's CPU).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from rmtc_hil.app import progress
 from rmtc_hil.app.compose import build_system, control_timing
 from rmtc_hil.app.output import print_json
 from rmtc_hil.config.drives import DriveProtocol
@@ -57,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
         d.stop_on_fault = True
         t0 = time.perf_counter()
         c0 = time.process_time()
-        result = system.run(duration_s=seconds)
+        with progress.timed("bench", seconds, avoid_cpus=_loop_cpus(system.rt_report)):
+            result = system.run(duration_s=seconds)
         elapsed = time.perf_counter() - t0
         cpu = time.process_time() - c0
         timing = system.loop.stats.summary()
@@ -112,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
         os.unlink(rrd_tmp.name)
     if args.floor:
         log.info("measuring the loop floor (%g s, pacing %s, empty cycle body)", seconds, cfg.loop.pacing.value)
-        floor = measure_floor(seconds, cfg.loop)
+        with progress.timed("bench floor", seconds, avoid_cpus=_loop_cpus(rt)):
+            floor = measure_floor(seconds, cfg.loop)
         out["floor"] = floor
         fp99 = floor.get("lateness_p99_s")
         if fp99 is not None and out["lateness_p99_s"] is not None:
@@ -129,3 +133,8 @@ def run(args: argparse.Namespace) -> int:
         )
     return 0 if summary["faults"] == 0 else 1
 
+
+def _loop_cpus(rt: Any) -> tuple[int, ...] | None:
+    """The CPUs the loop was pinned to (an RtReport or its dict), for the progress thread to avoid."""
+    cpus = rt.get("cpus") if isinstance(rt, dict) else getattr(rt, "cpus", None)
+    return tuple(cpus) if cpus else None

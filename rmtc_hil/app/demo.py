@@ -1,4 +1,6 @@
-"""``rmtc-hil demo``: daemon + emulated drives in one process on the in-process bus, scripted moves."""
+"""``rmtc-hil demo``: daemon + emulated drives in one process on the in-process bus, scripted moves.
+
+On a terminal, a progress bar of the moves completed (updated by a helper thread off the loop's CPU)."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import dataclasses
 import logging
 import time
 
+from rmtc_hil.app import progress
 from rmtc_hil.app.compose import build_system
 from rmtc_hil.app.output import print_json
 from rmtc_hil.config.system import load_system, packaged_config
@@ -45,7 +48,12 @@ def run(args: argparse.Namespace) -> int:
             # moves are queued until the duration (or Ctrl-C); the move in hand then finishes and settles
             d.script_loop_until_s = cfg.script.duration_s
             limit = None if cfg.script.duration_s is None else cfg.script.duration_s + LOOP_GRACE_S
-        result = system.run(duration_s=limit)
+        cpus = system.rt_report.cpus if system.rt_report is not None else None
+        with (
+            progress.bar("demo", total=None if cfg.script.loop else n_moves, unit="move") as bar,
+            progress.Ticker(lambda: progress.set_to(bar, d.moves.completed), active=not bar.disable, avoid_cpus=cpus),
+        ):
+            result = system.run(duration_s=limit)
         summary = d.summary()
         timing = system.loop.stats.summary()
         loop_analysis = system.analysis.as_dict() if system.analysis is not None else None

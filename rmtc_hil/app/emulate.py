@@ -1,9 +1,10 @@
 """``rmtc-hil emulate CONFIG [--interface I] [--channel C] [--duration S]``: the plant emulator.
 
 Runs the configured drives on the bus until SIGINT/SIGTERM or ``--duration`` seconds, then prints
-one summary line on stderr (nothing on stdout; the summary is printed at every verbosity). Exit 0
-on a normal stop; a bus that cannot be opened or a bad config is a one-line error (BusError /
-ConfigError) from the CLI.
+one summary line on stderr (nothing on stdout; the summary is printed at every verbosity). With
+``--duration`` on a terminal, a progress bar of the seconds elapsed (advanced between the
+emulator's 50 ms slices, never inside one). Exit 0 on a normal stop; a bus that cannot be
+opened or a bad config is a one-line error (BusError / ConfigError) from the CLI.
 
 Run-time fault injection: SIGUSR1 faults every drive (EMCY on CiA 402, an axis error on ODrive),
 SIGUSR2 adds a one-sample encoder glitch of 100 µm on every stage.
@@ -19,10 +20,12 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from types import FrameType
 
 import numpy as np
 
+from rmtc_hil.app import progress
 from rmtc_hil.config.emulator import FaultKind, load_emulator_config
 from rmtc_hil.edge.emulator.emulator import Emulator
 from rmtc_hil.edge.telemetry import Channels, TelemetrySink
@@ -96,7 +99,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("%d %s drive(s) on %s:%s, %s clock", len(config.stages), config.family.value, config.bus.interface,
              config.bus.channel, config.clock.value)
     try:
-        _loop(emu, stop, args.duration, requests)
+        with progress.bar("emulate", total=args.duration, unit="s", bar_format=progress.SECONDS_FORMAT,
+                          show=args.duration is not None) as bar:
+            _loop(emu, stop, args.duration, requests, lambda elapsed: progress.set_to(bar, elapsed))
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -107,14 +112,18 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _loop(emu: Emulator, stop: threading.Event, duration_s: float | None, requests: list[FaultKind]) -> None:
+def _loop(emu: Emulator, stop: threading.Event, duration_s: float | None, requests: list[FaultKind],
+          on_slice: Callable[[float], None] | None = None) -> None:
     # run_forever in slices so that signal-requested faults are applied from this thread
-    end = None if duration_s is None else time.monotonic() + duration_s
+    t0 = time.monotonic()
+    end = None if duration_s is None else t0 + duration_s
     while not stop.is_set():
         slice_s = 0.05 if end is None else min(0.05, end - time.monotonic())
         if slice_s <= 0:
             break
         emu.run_forever(stop, duration_s=slice_s)
+        if on_slice is not None:
+            on_slice(min(time.monotonic() - t0, duration_s or float("inf")))
         while requests:
             kind = requests.pop(0)
             if kind is FaultKind.DRIVE_FAULT:

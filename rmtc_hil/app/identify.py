@@ -12,7 +12,8 @@ Two ways (docs/identification.md):
 
 The output YAML (schema :class:`~rmtc_hil.core.identify.IdentificationReport`) holds per stage a
 ``plant`` mapping (StageParams: a, b, coulomb_pos_v, coulomb_neg_v), a ``nominal`` mapping (a, b) and
-H, c with 95 % intervals and the validation fit. Progress goes to stderr (a bar when it is a tty).
+H, c with 95 % intervals and the validation fit. On a terminal, a progress bar per stage on the
+bus (advanced by a helper thread from the experiment's cycle count, never from the cycle itself).
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 import yaml
 
+from rmtc_hil.app import progress
 from rmtc_hil.app.output import print_json
 from rmtc_hil.core.excitation import (
     ExcitationController,
@@ -56,34 +58,6 @@ NS = 1_000_000_000
 DEFAULT_SECONDS = 20.0
 
 log = logging.getLogger(__name__)
-
-
-# ------------------------------------------------------------------------------------ progress
-class Progress:
-    """A one-line bar on stderr, redrawn in place; silent unless stderr is a tty."""
-
-    def __init__(self, label: str, stream: TextIO | None = None, enabled: bool | None = None) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.enabled = self.stream.isatty() if enabled is None else enabled
-        self.label = label
-        self._last = -1
-
-    def __call__(self, fraction: float, extra: str = "") -> None:
-        if not self.enabled:
-            return
-        pct = int(100 * min(max(fraction, 0.0), 1.0))
-        if pct == self._last:
-            return
-        self._last = pct
-        width = 30
-        fill = pct * width // 100
-        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {pct:3d}% {extra}")
-        self.stream.flush()
-
-    def done(self) -> None:
-        if self.enabled and self._last >= 0:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 # ---------------------------------------------------------------------------------- recordings
@@ -405,7 +379,6 @@ class BusExperiment:
         frame_wait_s: float = 0.5e-3,
         lockstep: bool = False,
         origin_m: float = 0.0,
-        progress: Callable[[float, str], None] | None = None,
         stop: Callable[[], None] | None = None,
     ) -> None:
         self.group = group
@@ -418,7 +391,6 @@ class BusExperiment:
         self.frame_wait_ns = round(frame_wait_s * NS)
         self.lockstep = lockstep
         self.origin_m = origin_m
-        self.progress = progress
         self.stop = stop
         self.t = np.zeros(n_cycles)
         self.u = np.zeros(n_cycles)
@@ -454,8 +426,6 @@ class BusExperiment:
             else:
                 d.write(self.holds[d.name].step(y), now_ns)
         self.count += 1
-        if self.progress is not None:
-            self.progress(self.count / self.n, f"{self.stage} {t_s:5.1f}/{self.n * self.period_s:.1f} s")
         if self.count >= self.n and self.stop is not None:
             self.stop()
 
@@ -576,11 +546,10 @@ def excite_stage(
     n_cycles = math.floor(plan.total_s / period + 1e-9)
     log.info("%s: %.1f s of excitation, |u| <= %.3g V, within ±%.3g m of %.6g m", stage, n_cycles * period,
              limits.u_max_v, (limits.travel_m[1] - limits.travel_m[0]) / 2, position)
-    bar = Progress(f"identify {stage}")
     loop = FixedRateLoop.from_config(lambda k, t: None, cfg.loop)
     exp = BusExperiment(
         group, stage, ctrl, holds, n_cycles, period, peer=peer, lockstep=lockstep, origin_m=origin,
-        progress=bar, stop=lambda: loop.stop("done"),
+        stop=lambda: loop.stop("done"),
     )
     loop.cycle = exp.cycle
     aborted: list[str] = []
@@ -591,10 +560,15 @@ def excite_stage(
 
     restore = stop_on_signals(on_signal, signals=_term_signals())
     try:
-        loop.run(max_cycles=n_cycles)
+        total_s = n_cycles * period
+        with (
+            progress.bar(f"identify {stage}", total=total_s, unit="s", bar_format=progress.SECONDS_FORMAT) as bar,
+            progress.Ticker(lambda: progress.set_to(bar, min(exp.count, n_cycles) * period), active=not bar.disable,
+                            avoid_cpus=None),
+        ):
+            loop.run(max_cycles=n_cycles)
     finally:
         restore()
-        bar.done()
         for d in group.drives:
             with contextlib.suppress(Exception):
                 d.write(0.0, time.monotonic_ns())

@@ -449,6 +449,10 @@ class Report:
     delay: DelayData
 
 
+#: the sections :func:`build_report` announces through ``progress`` (one call each, in order)
+REPORT_SECTIONS = 5
+
+
 def build_report(n_seeds: int = FULL_SEEDS, *, quick: bool = False,
                  progress: Callable[[str], None] | None = None,
                  tracking_setup: TrackingSetup | None = None) -> Report:

@@ -12,7 +12,8 @@
 - ``--json``: one object with the interface's metric keys plus ``controller``, ``error_rate``,
   ``input_delay_samples``, ``seed``/``seeds`` and ``modes`` (every option the run used);
 - ``--plot FILE.png``: the run (the first seed) as a figure; ``--rrd FILE`` / ``--viewer`` /
-  ``--connect ADDR``: the run (the first seed) through the telemetry layer's ``log_simulation``.
+  ``--connect ADDR``: the run (the first seed) through the telemetry layer's ``log_simulation``;
+- with ``--seeds N`` on a terminal, a progress bar of the samples simulated (all seeds step together).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from rmtc_hil.app import progress
 from rmtc_hil.app.output import print_json
 from rmtc_hil.config.sim import SimConfig, load_sim_config, with_design
 from rmtc_hil.core.analysis import LoopAnalysis
@@ -295,7 +297,10 @@ def run(args: argparse.Namespace) -> int:
     seeds, statistics = choose_seeds(cfg, args.seed, args.seeds)
     log.debug("%s: %s, seeds %d…%d", args.config, cfg.scenario.__class__.__name__, seeds[0], seeds[-1])
     if statistics:
-        results = run_batch(cfg.scenario, seeds)
+        with progress.bar(f"simulate {len(seeds)} seeds", total=cfg.scenario.settings.n_samples,
+                          unit="sample") as bar:
+            results = run_batch(cfg.scenario, seeds,
+                                progress=None if bar.disable else lambda k, n: progress.set_to(bar, k))
         stats = seed_stats(results)
         first = results[0]
     else:

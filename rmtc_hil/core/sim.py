@@ -58,6 +58,12 @@ from rmtc_hil.core.timing import DriveTiming, DriveTimingModel, TimingPreset, ad
 from rmtc_hil.core.trajectory import MinimumTimeTrajectory, plan
 
 FloatArray = NDArray[np.float64]
+#: ``progress(k, n)``: sample k of n is next (for a progress bar; see :func:`run_batch`)
+Progress = Callable[[int, int], None]
+
+
+def _progress_stride(n: int) -> int:
+    return max(1, n // 100)
 
 
 # --------------------------------------------------------------------------- scenario
@@ -761,7 +767,8 @@ def _is_linear(p: StageParams) -> bool:
     return p.breakaway_pos_v == 0.0 and p.breakaway_neg_v == 0.0 and p.coulomb_pos_v == 0.0 and p.coulomb_neg_v == 0.0
 
 
-def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool) -> list[SimResult]:
+def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool,
+                progress: Progress | None = None) -> list[SimResult]:
     st = sc.settings
     T = st.period_s
     N = st.n_samples
@@ -793,7 +800,10 @@ def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool) -> l
     ref = ReferenceSample()
     ydl, vdl, adl = yd.tolist(), vd.tolist(), ad.tolist()
     x1: Any = None
+    every = _progress_stride(N)
     for k in range(N):
+        if progress is not None and k % every == 0:
+            progress(k, N)
         y = plant.position_m
         if enc.fresh or x1 is None:  # a drive clock may leave a period without a new sample
             x1 = _measure(enc.take(), noise[k] if batch else float(noise[k, 0]), res)
@@ -822,7 +832,8 @@ def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool) -> l
     return out
 
 
-def _run_dual(sc: DualStageScenario, seeds: Sequence[int], batch: bool) -> list[SimResult]:
+def _run_dual(sc: DualStageScenario, seeds: Sequence[int], batch: bool,
+              progress: Progress | None = None) -> list[SimResult]:
     st = sc.settings
     T = st.period_s
     N = st.n_samples
@@ -872,7 +883,10 @@ def _run_dual(sc: DualStageScenario, seeds: Sequence[int], batch: bool) -> list[
     ydl, vdl, adl = yd.tolist(), vd.tolist(), ad.tolist()
     m1: Any = None
     m2: Any = None
+    every = _progress_stride(N)
     for k in range(N):
+        if progress is not None and k % every == 0:
+            progress(k, N)
         y1, y2 = coarse.position_m, fine.position_m
         if enc1.fresh or m1 is None:
             m1 = _measure(enc1.take(), noise1[k] if batch else float(noise1[k, 0]), res)
@@ -936,13 +950,20 @@ def run(scenario: Scenario, seed: int = 0) -> SimResult:
     return _run_single(scenario, [seed], batch=False)[0]
 
 
-def run_batch(scenario: Scenario, seeds: Sequence[int]) -> list[SimResult]:
-    """Runs for every seed, stepped together with numpy arrays (the vectorised engine)."""
+def run_batch(scenario: Scenario, seeds: Sequence[int], progress: Progress | None = None) -> list[SimResult]:
+    """Runs for every seed, stepped together with numpy arrays (the vectorised engine).
+
+    ``progress(k, n)``: called about every 1 % of the ``n`` samples, before sample ``k``, and once
+    with ``(n, n)`` at the end (for a progress bar: the results do not depend on it)."""
     seeds = [int(s) for s in seeds]
     check(len(seeds) > 0, "seeds", "need at least one seed")
     if isinstance(scenario, DualStageScenario):
-        return _run_dual(scenario, seeds, batch=True)
-    return _run_single(scenario, seeds, batch=True)
+        out = _run_dual(scenario, seeds, batch=True, progress=progress)
+    else:
+        out = _run_single(scenario, seeds, batch=True, progress=progress)
+    if progress is not None:
+        progress(scenario.settings.n_samples, scenario.settings.n_samples)
+    return out
 
 
 def run_seeds(scenario: Scenario, seeds: Sequence[int] | int = 20) -> SeedStats:
