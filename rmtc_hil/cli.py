@@ -26,8 +26,31 @@ from rmtc_hil.logs import configure as configure_logging
 log = logging.getLogger(__name__)
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Descriptions and epilogs as written (examples keep their lines); an option's default is shown
+    as ``(default: X)`` unless its help already says what it defaults to, or it has no value
+    (None, a flag's False, a count's 0)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if "%(default)" in text or "default" in text.lower():
+            return text
+        if action.default is None or action.default is False or action.default is argparse.SUPPRESS:
+            return text
+        if isinstance(action, argparse._CountAction | argparse._VersionAction):
+            return text
+        if not action.option_strings and action.nargs not in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text
+        return super()._get_help_string(action)
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse that reports errors as one line naming the argument (exit 2)."""
+    """argparse that reports errors as one line naming the argument (exit 2), and shows defaults and
+    examples in ``--help`` (:class:`HelpFormatter`)."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -139,7 +162,8 @@ def nonneg_int(text: str) -> int:
 
 
 def _add_rerun(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rrd", type=out_file, metavar="FILE", help="record telemetry to this .rrd file")
+    p.add_argument("--rrd", type=out_file, metavar="FILE", help="record telemetry to this .rrd file "
+                   "(view it with `rerun FILE`)")
     p.add_argument("--viewer", action="store_true", help="spawn a local Rerun viewer")
     p.add_argument("--connect", metavar="ADDR", help="stream to a running Rerun viewer on this machine")
 
@@ -155,6 +179,48 @@ def _add_bus(p: argparse.ArgumentParser) -> None:
                    help="nominal bitrate; socketcan's is the kernel's (ip link): checked, a warning if it differs")
 
 
+#: one or two example invocations per command, shown at the end of ``rmtc-hil COMMAND --help``
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "trajectory": ("rmtc-hil trajectory --a 10 --b 5 --distance 0.1",
+                   "rmtc-hil trajectory --a 10 --b 5 --distance 0.1 --coulomb 0.02 --csv move.csv --json"),
+    "simulate": ("rmtc-hil simulate paper/case3 --seeds 20",
+                 "rmtc-hil simulate configs/paper/dual_case3_nmc.yaml --drive-timing cia402-sync --design rule --json"),
+    "reproduce": ("rmtc-hil reproduce --out reproduce-out",
+                  "rmtc-hil reproduce --quick --out /tmp/reproduce-quick"),
+    "emulate": ("rmtc-hil emulate vcan-emulator-cia402 --interface socketcan --channel vcan0",
+                "rmtc-hil emulate emulator-odrive --duration 10 --rrd plant.rrd"),
+    "run": ("rmtc-hil run vcan-daemon-cia402 --rrd today.rrd",
+            "rmtc-hil run demo --socket /tmp/rmtc.sock --duration 60"),
+    "demo": ("rmtc-hil demo",
+             "rmtc-hil demo --loop --duration 60 --viewer"),
+    "ctl": ("rmtc-hil ctl status",
+            "rmtc-hil ctl move 0.05 --socket /tmp/rmtc.sock --json"),
+    "identify": ("rmtc-hil identify demo --stage coarse --out plant.yaml --plot fit.png",
+                 "rmtc-hil identify --recording rec.csv --out plant.yaml"),
+    "bench": ("rmtc-hil bench --seconds 60 --json --floor",
+              "rmtc-hil bench --seconds 10 --sink rerun"),
+    "configs": ("rmtc-hil configs list",
+                "rmtc-hil configs show paper/case3"),
+}
+
+TOP_EPILOG = """\
+-v/-q may be given before or after the command. Diagnostics go to stderr as
+`rmtc-hil COMMAND: [LEVEL: ]MESSAGE`; a command's result (stdout, --json) is
+the same at every level. Progress bars are drawn only when stderr is a terminal.
+`rmtc-hil COMMAND --help` lists a command's flags, their defaults and examples.
+
+examples:
+  rmtc-hil demo
+  rmtc-hil -v simulate paper/case3 --seeds 20"""
+
+
+def examples_epilog(name: str) -> str | None:
+    lines = EXAMPLES.get(name)
+    if not lines:
+        return None
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
 def _add_verbosity(p: argparse.ArgumentParser, *, after_command: bool) -> None:
     """``-v``/``-q`` (counted); after the command they count into ``verbose_after``/``quiet_after``
     (absent unless given), which :func:`verbosity_of` adds to the top-level counts."""
@@ -163,7 +229,7 @@ def _add_verbosity(p: argparse.ArgumentParser, *, after_command: bool) -> None:
     p.add_argument("-v", "--verbose", action="count", dest="verbose" + suffix, default=default,
                    help="more diagnostics on stderr: debug lines, canopen's log")
     p.add_argument("-q", "--quiet", action="count", dest="quiet" + suffix, default=default,
-                   help="fewer diagnostics: warnings and errors only (-qq: errors only)")
+                   help="fewer diagnostics: warnings and errors only, no progress bar (-qq: errors only)")
 
 
 def verbosity_of(args: argparse.Namespace) -> Verbosity:
@@ -173,14 +239,18 @@ def verbosity_of(args: argparse.Namespace) -> Verbosity:
 
 
 def _finish_subparsers(sub: argparse._SubParsersAction) -> None:
-    """Every command: ``-v``/``-q`` after it too."""
-    for sp in sub.choices.values():
+    """Every command: ``-v``/``-q`` after it too, and its examples as the epilog of its ``--help``."""
+    for name, sp in sub.choices.items():
         _add_verbosity(sp, after_command=True)
+        if sp.epilog is None:
+            sp.epilog = examples_epilog(name)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="rmtc-hil", description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--version", action="version", version=f"rmtc-hil {__version__}")
+    parser = _Parser(prog="rmtc-hil", description=__doc__.splitlines()[0] if __doc__ else None,
+                     epilog=TOP_EPILOG)
+    parser.add_argument("--version", action="version", version=f"rmtc-hil {__version__}",
+                        help="print the version and exit")
     _add_verbosity(parser, after_command=False)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
@@ -194,14 +264,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="signed move distance D [m], |D| <= 1000")
     p.add_argument("--start", type=bounded_float(-1e3, 1e3), default=0.0, help="start position y0 [m]")
     p.add_argument("--coulomb", type=finite_float, default=None,
-                   help="normalised Coulomb friction f_c in [0, 1) (Remark 1)")
+                   help="normalised Coulomb friction f_c in [0, 1) (Remark 1; default: 0, none)")
     p.add_argument("--dt", type=bounded_float(1e-6, 1.0), default=1e-3, help="CSV sample period [s], in [1e-6, 1]")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--json", action="store_true", help="print the trajectory as one JSON object")
     p.add_argument("--csv", type=out_file, metavar="FILE", help="write t, y, ẏ, ÿ sampled at --dt")
     p.set_defaults(module="trajectory")
 
     p = sub.add_parser("simulate", help="offline closed-loop simulation of a move")
-    p.add_argument("config", type=config_arg, metavar="CONFIG")
+    p.add_argument("config", type=config_arg, metavar="CONFIG",
+                   help="simulation config: a YAML file or a packaged name (e.g. paper/case3)")
     p.add_argument("--controller", default=None,
                    help="rmtc, rmtc-ff, pd, pd-po, ptos, ptos-continuous (default: the config's)")
     p.add_argument("--drive-timing", default=None, metavar="NAME",
@@ -210,38 +281,47 @@ def build_parser() -> argparse.ArgumentParser:
                    help="whole periods of input delay (default: the drive timing's)")
     p.add_argument("--design", default=None, choices=("given", "rule"),
                    help="gains as the config gives them, or by the design rule (default: the config's)")
-    p.add_argument("--seeds", type=bounded_int(1, 10_000), default=None,
-                   help="run N noise seeds (1 to 10000), report statistics")
-    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=None, help="noise seed (single run)")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--plot", type=out_file, metavar="FILE.png")
+    p.add_argument("--seeds", type=bounded_int(1, 10_000), default=None, metavar="N",
+                   help="run N noise seeds (1 to 10000), report statistics (default: the config's seeds)")
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=None,
+                   help="noise seed (single run; with --seeds the first of N; default: the config's)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (the metrics) instead of the table")
+    p.add_argument("--plot", type=out_file, metavar="FILE.png", help="write a figure of the run (the first seed)")
     _add_rerun(p)
     p.set_defaults(module="simulate")
 
     p = sub.add_parser("reproduce", help="re-run the paper's simulation section, write a report")
-    p.add_argument("--out", type=out_dir, default="reproduce-out", metavar="DIR")
-    p.add_argument("--quick", action="store_true", help="fewer seeds, for a fast check")
+    p.add_argument("--out", type=out_dir, default="reproduce-out", metavar="DIR",
+                   help="directory for README.md, the figures and results.json (new, empty, or a previous report's)")
+    p.add_argument("--quick", action="store_true", help="3 noise seeds instead of 20, for a fast check")
     p.set_defaults(module="reproduce")
 
     p = sub.add_parser("emulate", help="plant emulator on the CAN bus")
-    p.add_argument("config", type=config_arg, metavar="CONFIG")
+    p.add_argument("config", type=config_arg, metavar="CONFIG",
+                   help="emulator config: a YAML file or a packaged name (e.g. emulator-cia402)")
     _add_bus(p)
-    p.add_argument("--duration", type=seconds_arg, default=None, help="stop after S seconds")
+    p.add_argument("--duration", type=seconds_arg, default=None,
+                   help="stop after S seconds (default: run until SIGINT/SIGTERM)")
     _add_rerun(p)
     p.set_defaults(module="emulate")
 
     p = sub.add_parser("run", help="the control daemon on the configured bus")
-    p.add_argument("config", type=config_arg, metavar="CONFIG")
+    p.add_argument("config", type=config_arg, metavar="CONFIG",
+                   help="daemon config: a YAML file or a packaged name (e.g. vcan-daemon-cia402)")
     _add_bus(p)
-    p.add_argument("--socket", type=socket_path, default=None, metavar="PATH", help="control socket path")
-    p.add_argument("--duration", type=seconds_arg, default=None, help="stop after S seconds")
+    p.add_argument("--socket", type=socket_path, default=None, metavar="PATH",
+                   help="control socket path (default: the config's ctl.socket_path, else "
+                        "$XDG_RUNTIME_DIR/rmtc-hil.sock or /tmp/rmtc-hil-<uid>.sock)")
+    p.add_argument("--duration", type=seconds_arg, default=None,
+                   help="stop (controlled) after S seconds (default: run until SIGINT/SIGTERM)")
     p.add_argument("--clear-faults", action="store_true",
                    help="clear a fault a drive is in at start-up (logged); without it such a drive is an error")
     _add_rerun(p)
     p.set_defaults(module="run")
 
     p = sub.add_parser("demo", help="daemon + emulator in one process on an in-process bus")
-    p.add_argument("--duration", type=seconds_arg, default=None, help="seconds of moves")
+    p.add_argument("--duration", type=seconds_arg, default=None,
+                   help="seconds of moves (default: the config's script.duration_s, else until the moves are done)")
     p.add_argument("--clear-faults", action="store_true",
                    help="clear a fault a drive is in at start-up (logged); without it such a drive is an error")
     p.add_argument("--loop", action="store_true",
@@ -249,28 +329,36 @@ def build_parser() -> argparse.ArgumentParser:
                         "live with --viewer or --connect")
     p.add_argument("--config", type=config_arg, default=None,
                    help="demo config: a file or a packaged name (default: the packaged demo)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     _add_rerun(p)
     p.set_defaults(module="demo")
 
     p = sub.add_parser("ctl", help="talk to a running daemon over its control socket")
-    p.add_argument("action", choices=["status", "move", "stop", "enable", "disable", "clear"])
+    p.add_argument("action", choices=["status", "move", "stop", "enable", "disable", "clear"],
+                   help="status, move POS, stop (minimum-time stop), enable, disable, clear (a latched fault)")
     p.add_argument("position", nargs="?", type=finite_float, default=None, metavar="POS",
                    help="end-point target [m] (move)")
-    p.add_argument("--socket", type=socket_path, default=None, metavar="PATH")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--socket", type=socket_path, default=None, metavar="PATH",
+                   help="the daemon's control socket (default: $XDG_RUNTIME_DIR/rmtc-hil.sock or "
+                        "/tmp/rmtc-hil-<uid>.sock)")
+    p.add_argument("--json", action="store_true", help="print the daemon's reply as one JSON object")
     p.set_defaults(module="ctl")
 
     p = sub.add_parser("identify", help="identify H, c and Coulomb friction")
-    p.add_argument("config", nargs="?", type=config_arg, default=None, metavar="CONFIG")
+    p.add_argument("config", nargs="?", type=config_arg, default=None, metavar="CONFIG",
+                   help="daemon config for a bus experiment (its drives, or its in-process emulator): a file "
+                        "or a packaged name; omit with --recording")
     _add_bus(p)
-    p.add_argument("--stage", choices=["coarse", "fine"], default=None)
+    p.add_argument("--stage", choices=["coarse", "fine"], default=None,
+                   help="identify this stage only (default: every stage, one after the other)")
     p.add_argument("--recording", default=None, metavar="FILE", help=".rrd or CSV (t, u, y) to fit offline")
-    p.add_argument("--out", type=out_file, default=None, metavar="FILE.yaml")
-    p.add_argument("--plot", type=out_file, default=None, metavar="FILE.png")
+    p.add_argument("--out", type=out_file, default=None, metavar="FILE.yaml",
+                   help="write the identified parameters as YAML (default: print the YAML on stdout)")
+    p.add_argument("--plot", type=out_file, default=None, metavar="FILE.png",
+                   help="write a figure: measured vs model, residual, velocity, u")
     p.add_argument("--seconds", type=bounded_float(0.1, 3600.0), default=None,
-                   help="excitation length per stage [s], 0.1 to 3600")
-    p.add_argument("--json", action="store_true")
+                   help="excitation length per stage [s], 0.1 to 3600 (default: 20)")
+    p.add_argument("--json", action="store_true", help="print the fit as one JSON object")
     p.add_argument("--input-delay", type=finite_float, default=None, metavar="S",
                    help="u_k acts from t_k + S (0 <= S < 2 periods; default: 0 offline, on the bus the "
                         "configured drive timing's delay + current-loop lag)")
@@ -285,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds of random moves, 0.01 to 3600")
     p.add_argument("--config", type=config_arg, default=None,
                    help="config: a file or a packaged name (default: the packaged demo)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print every measurement as one JSON object")
     p.add_argument("--floor", action="store_true", help="also measure this machine's no-op loop floor")
     p.add_argument("--sink", choices=["null", "rerun"], default="null", help="telemetry sink during the run")
     p.set_defaults(module="bench")
