@@ -51,8 +51,10 @@ def test_errors_are_printed_even_with_qq(capsys: pytest.CaptureFixture[str], tmp
     sock = str(tmp_path / "none.sock")
     rc, out, err = _run(capsys, "-qq", "ctl", "status", "--socket", sock)
     assert rc == 2 and out == "" and err == f"rmtc-hil ctl: error: no daemon at {sock}\n"
-    rc, _, err = _run(capsys, "-qq", "simulate", str(tmp_path / "missing.yaml"))
-    assert rc == 2 and err.count("\n") == 1 and err.startswith("rmtc-hil simulate: error: ")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("scenario: {plant: {a: -1}}\n", encoding="utf-8")
+    rc, _, err = _run(capsys, "-qq", "simulate", str(bad))
+    assert rc == 2 and err.count("\n") == 1 and err.startswith("rmtc-hil simulate: error: ") and "bad.yaml" in err
 
 
 def test_warnings_show_with_q_but_not_qq(capsys: pytest.CaptureFixture[str]) -> None:
