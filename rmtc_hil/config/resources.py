@@ -112,14 +112,18 @@ def resolve_config(text: str) -> Path:
     A path that names no file and is not a packaged name either gets one error that says both.
     """
     path = Path(text)
-    if path.is_file():
-        return path
-    if path.exists():
-        raise ConfigError(f"{text}: not a regular file")
+    shown = text if len(text) <= 80 else text[:79] + "…"
+    try:
+        if path.is_file():
+            return path
+        if path.exists():
+            raise ConfigError(f"{shown}: not a regular file")
+    except OSError as exc:  # a name too long, a path through a file, ...
+        raise ConfigError(f"{shown!r}: not a usable path ({exc.strerror or exc})") from None
     stem = text.removesuffix(".yaml")
     if _NAME.fullmatch(stem) and ".." not in stem and (CONFIGS_DIR / f"{stem}.yaml").is_file():
         return CONFIGS_DIR / f"{stem}.yaml"
-    raise ConfigError(f"{text}: no such file, and no packaged config of that name "
+    raise ConfigError(f"{shown}: no such file, and no packaged config of that name "
                       "(rmtc-hil configs list shows them)")
 
 
