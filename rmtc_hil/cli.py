@@ -401,8 +401,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    parser = build_parser()
-    try:  # argument types read files (CONFIG): a stop signal may arrive here too
+    try:  # building the parser and the argument types (CONFIG reads files): a stop signal may come here too
+        parser = build_parser()
         args = parser.parse_args(argv)
     except StopRequested as exc:
         print(f"rmtc-hil: {exc}", file=sys.stderr)

@@ -82,6 +82,8 @@ def test_demo_stops_cleanly_on_every_stop_signal(tmp_path: Path, sig: signal.Sig
         assert proc.returncode == 0, err[-2000:]
         summary = json.loads(out)
         assert summary["faults"] == 0 and summary["stop_reason"] == "controlled stop complete", summary
+    elif proc.returncode == -sig and not err and not rrd.exists():
+        pass  # the signal beat the interpreter to main's first line (a loaded host): nothing was opened
     else:  # start-up abandoned
         assert proc.returncode == 128 + sig, (proc.returncode, err[-2000:])
         assert f"stopped by {sig.name}" in err and "Traceback" not in err, err[-2000:]
@@ -114,7 +116,8 @@ def test_run_stops_cleanly_and_removes_its_socket(tmp_path: Path, sig: signal.Si
             proc.kill()
     assert "Traceback" not in err, err[-2000:]
     started = "cycles" in err and "stopped (" in err
-    assert proc.returncode in ((0,) if started else (128 + sig,)), (proc.returncode, err[-2000:])
+    before_main = proc.returncode == -sig and not err and not rrd.exists()  # the signal beat main: nothing opened
+    assert before_main or proc.returncode in ((0,) if started else (128 + sig,)), (proc.returncode, err[-2000:])
     if when == "mid-move":
         assert started
     assert not sock.exists(), "socket file left behind"
@@ -167,3 +170,28 @@ def test_a_second_run_on_the_same_socket_touches_no_drive(tmp_path: Path) -> Non
     finally:
         if first.poll() is None:
             first.kill()
+
+
+def test_a_start_up_signal_whose_exception_is_swallowed_still_stops_before_the_loop() -> None:
+    """Python drops an exception raised by a signal handler that runs inside a finalizer (seen: a
+    SIGTERM 0.12 s after launch, during an import, let `run` start its loop and run on). The router
+    remembers the signal, and the loop's start raises it: the loop never runs."""
+    import contextlib
+
+    from rmtc_hil.edge import signals as sg
+    from rmtc_hil.errors import StopRequested
+
+    restore = sg.install_stop_signals()
+    try:
+        with contextlib.suppress(Exception):  # what a finalizer's "Exception ignored in" amounts to
+            sg._ROUTER.handler(signal.SIGTERM, None)
+        started: list[str] = []
+        with pytest.raises(StopRequested) as exc:
+            sg.stop_on_signals(started.append)
+        assert exc.value.exit_code == 128 + signal.SIGTERM and "SIGTERM" in str(exc.value)
+        assert started == []
+        # raised once: the next start (after an unwound start-up) is not stopped again
+        leave = sg.stop_on_signals(started.append)
+        leave()
+    finally:
+        restore()

@@ -24,7 +24,12 @@ class _SignalRouter:
     closed); *running* (:func:`stop_on_signals` registered callbacks): the first signal calls
     ``on_first``, every later one ``on_second``; *closing* (after the loop): signals are counted and
     ignored, so the exit path (disable, summary, recording) is not cut short; a third one there
-    raises anyway (a way out of a hung exit)."""
+    raises anyway (a way out of a hung exit).
+
+    Python can swallow an exception raised from a signal handler: when the handler runs inside a
+    finalizer (a garbage collection during an import, say), the exception is "ignored" and start-up
+    goes on. So the first signal is also remembered (:attr:`pending`), and :func:`stop_on_signals`
+    raises it before the loop starts: a stop signal is never lost."""
 
     def __init__(self) -> None:
         self.installed = False
@@ -34,6 +39,8 @@ class _SignalRouter:
         self.closing_count = 0
         self.closing = False
         self.raised = False
+        #: the first start-up signal (name, number), until the loop is reached or start-up unwinds
+        self.pending: tuple[str, int] | None = None
 
     def handler(self, signum: int, frame: FrameType | None) -> None:
         name = signal.Signals(signum).name
@@ -50,6 +57,8 @@ class _SignalRouter:
                 return
         if not self.raised or self.closing:
             self.raised = True
+            if self.pending is None:
+                self.pending = (name, signum)
             raise StopRequested(name, signum)
 
 
@@ -67,6 +76,7 @@ def install_stop_signals() -> Callable[[], None]:
     _ROUTER.installed = True
     _ROUTER.closing = False
     _ROUTER.raised = False
+    _ROUTER.pending = None
 
     def restore() -> None:
         for s, h in old.items():
@@ -91,6 +101,11 @@ def stop_on_signals(
     if threading.current_thread() is not threading.main_thread():
         raise RuntimeError("stop_on_signals must be called from the main thread")
     if _ROUTER.installed:
+        if _ROUTER.pending is not None and not _ROUTER.closing:
+            # a start-up signal whose exception Python swallowed: start-up got here, the loop must not run
+            name, signum = _ROUTER.pending
+            _ROUTER.pending = None
+            raise StopRequested(name, signum)
         _ROUTER.on_first, _ROUTER.on_second = on_first, on_second
         _ROUTER.running_count = 0
         _ROUTER.closing = False
