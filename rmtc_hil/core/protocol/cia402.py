@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum, IntEnum
 
@@ -972,6 +973,26 @@ Cia402Payload = (
 )
 
 
+def _decode_time(data: bytes | bytearray | memoryview) -> bytes:
+    _need_len(data, 6, "TIME")
+    return bytes(data)
+
+
+_FrameDecoder = Callable[[bytes | bytearray | memoryview], Cia402Payload]
+#: the payload decoder of each kind of frame this codec maps (PDOs 2..4 have none)
+_FRAME_DECODERS: dict[FrameKind, _FrameDecoder] = {
+    FrameKind.TPDO1: decode_tpdo1,
+    FrameKind.RPDO1: decode_rpdo1,
+    FrameKind.SYNC: decode_sync,
+    FrameKind.HEARTBEAT: decode_heartbeat,
+    FrameKind.EMCY: decode_emcy,
+    FrameKind.NMT: decode_nmt,
+    FrameKind.SDO_RX: decode_sdo_request,
+    FrameKind.SDO_TX: decode_sdo_response,
+    FrameKind.TIME: _decode_time,
+}
+
+
 def decode_frame(cob: int, data: bytes | bytearray | memoryview) -> tuple[FrameKind, int, Cia402Payload]:
     """(kind, node id, payload) for any frame of the table.
 
@@ -981,23 +1002,7 @@ def decode_frame(cob: int, data: bytes | bytearray | memoryview) -> tuple[FrameK
     PDOs 2..4 have no mapping here: UnknownFrameError.
     """
     kind, node = classify(cob)
-    if kind is FrameKind.TPDO1:
-        return kind, node, decode_tpdo1(data)
-    if kind is FrameKind.RPDO1:
-        return kind, node, decode_rpdo1(data)
-    if kind is FrameKind.SYNC:
-        return kind, node, decode_sync(data)
-    if kind is FrameKind.HEARTBEAT:
-        return kind, node, decode_heartbeat(data)
-    if kind is FrameKind.EMCY:
-        return kind, node, decode_emcy(data)
-    if kind is FrameKind.NMT:
-        return kind, node, decode_nmt(data)
-    if kind is FrameKind.SDO_RX:
-        return kind, node, decode_sdo_request(data)
-    if kind is FrameKind.SDO_TX:
-        return kind, node, decode_sdo_response(data)
-    if kind is FrameKind.TIME:
-        _need_len(data, 6, "TIME")
-        return kind, node, bytes(data)
-    raise UnknownFrameError(f"COB-ID 0x{cob:03X} ({kind.name}) has no mapping in this codec")
+    decoder = _FRAME_DECODERS.get(kind)
+    if decoder is None:
+        raise UnknownFrameError(f"COB-ID 0x{cob:03X} ({kind.name}) has no mapping in this codec")
+    return kind, node, decoder(data)
