@@ -900,32 +900,32 @@ def sdo_address(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     return index, sub
 
 
-def decode_sdo_request(data: bytes | bytearray | memoryview) -> SdoMessage:
-    """Decode a client -> server frame (COB-ID 0x600 + node): what an emulated drive receives."""
-    _need_len(data, SDO_DLC, "SDO request")
+def _decode_sdo(data: bytes | bytearray | memoryview, what: str, carrying: tuple[int, SdoKind],
+                bare: tuple[int, SdoKind]) -> SdoMessage:
+    """An expedited SDO frame: an abort, the command (``(specifier, kind)``) that carries a value, or
+    the one that carries none; ``what`` ("request" / "response") names it in errors."""
+    _need_len(data, SDO_DLC, f"SDO {what}")
     cmd, index, sub = _SDO_HEAD.unpack_from(data)
     rest = bytes(data[4:8])
     if cmd == SDO_ABORT:
         return SdoMessage(SdoKind.ABORT, index, sub, abort_code=_SDO_U32.unpack(rest)[0])
-    if cmd & 0xE0 == SDO_CCS_DOWNLOAD:
-        return SdoMessage(SdoKind.DOWNLOAD_REQUEST, index, sub, _expedited_payload(cmd, rest))
-    if cmd & 0xE0 == SDO_CCS_UPLOAD:
-        return SdoMessage(SdoKind.UPLOAD_REQUEST, index, sub)
-    raise ProtocolError(f"SDO request command byte 0x{cmd:02X} not supported (expedited only)")
+    if cmd & 0xE0 == carrying[0]:
+        return SdoMessage(carrying[1], index, sub, _expedited_payload(cmd, rest))
+    if cmd & 0xE0 == bare[0]:
+        return SdoMessage(bare[1], index, sub)
+    raise ProtocolError(f"SDO {what} command byte 0x{cmd:02X} not supported (expedited only)")
+
+
+def decode_sdo_request(data: bytes | bytearray | memoryview) -> SdoMessage:
+    """Decode a client -> server frame (COB-ID 0x600 + node): what an emulated drive receives."""
+    return _decode_sdo(data, "request", (SDO_CCS_DOWNLOAD, SdoKind.DOWNLOAD_REQUEST),
+                       (SDO_CCS_UPLOAD, SdoKind.UPLOAD_REQUEST))
 
 
 def decode_sdo_response(data: bytes | bytearray | memoryview) -> SdoMessage:
     """Decode a server -> client frame (COB-ID 0x580 + node): what the host receives."""
-    _need_len(data, SDO_DLC, "SDO response")
-    cmd, index, sub = _SDO_HEAD.unpack_from(data)
-    rest = bytes(data[4:8])
-    if cmd == SDO_ABORT:
-        return SdoMessage(SdoKind.ABORT, index, sub, abort_code=_SDO_U32.unpack(rest)[0])
-    if cmd & 0xE0 == SDO_SCS_DOWNLOAD:
-        return SdoMessage(SdoKind.DOWNLOAD_RESPONSE, index, sub)
-    if cmd & 0xE0 == SDO_SCS_UPLOAD:
-        return SdoMessage(SdoKind.UPLOAD_RESPONSE, index, sub, _expedited_payload(cmd, rest))
-    raise ProtocolError(f"SDO response command byte 0x{cmd:02X} not supported (expedited only)")
+    return _decode_sdo(data, "response", (SDO_SCS_UPLOAD, SdoKind.UPLOAD_RESPONSE),
+                       (SDO_SCS_DOWNLOAD, SdoKind.DOWNLOAD_RESPONSE))
 
 
 _VALUE_STRUCTS: dict[DataType, struct.Struct] = {
