@@ -71,6 +71,19 @@ _PDO_OBJECTS = (_Obj.RPDO1_COMM, _Obj.RPDO1_MAPPING, _Obj.TPDO1_COMM, _Obj.TPDO1
 _READ_ONLY_OBJECTS = (_Obj.STATUSWORD, _Obj.POSITION_ACTUAL, _Obj.VELOCITY_ACTUAL, _Obj.MODES_OF_OPERATION_DISPLAY,
                       _Obj.TORQUE_ACTUAL)
 
+#: objects answered from the drive state, not the object dictionary: the attribute that holds each
+_LIVE_ATTRS: dict[int, str] = {
+    _Obj.STATUSWORD: "statusword",
+    _Obj.POSITION_ACTUAL: "position_counts",
+    _Obj.VELOCITY_ACTUAL: "velocity_counts_s",
+    _Obj.MODES_OF_OPERATION_DISPLAY: "mode_display",
+    _Obj.TORQUE_ACTUAL: "torque_actual_permille",
+    _Obj.ERROR_REGISTER: "error_register",
+    _Obj.CONTROLWORD: "controlword",
+    _Obj.TARGET_TORQUE: "target_permille",
+    _Obj.MODES_OF_OPERATION: "mode",
+}
+
 _DEFAULT_TPDO = tuple((o.index, o.subindex, o.bit_length) for o in co.TPDO1_MAPPING)
 _DEFAULT_RPDO = tuple((o.index, o.subindex, o.bit_length) for o in co.RPDO1_MAPPING)
 _U32 = struct.Struct("<I")
@@ -290,25 +303,11 @@ class EmulatedCia402Drive:
         return self.scaling.counts_s_from_velocity_m_s(self.host.bank.plants[self.index].velocity_mps)
 
     def _live(self, index: int, sub: int) -> int | None:
-        if index == _Obj.STATUSWORD:
-            return self.statusword
-        if index == _Obj.POSITION_ACTUAL:
-            return self.position_counts
-        if index == _Obj.VELOCITY_ACTUAL:
-            return self.velocity_counts_s
-        if index == _Obj.MODES_OF_OPERATION_DISPLAY:
-            return self.mode_display
-        if index == _Obj.TORQUE_ACTUAL:
-            return self.torque_actual_permille
-        if index == _Obj.ERROR_REGISTER:
-            return self.error_register
-        if index == _Obj.CONTROLWORD:
-            return self.controlword
-        if index == _Obj.TARGET_TORQUE:
-            return self.target_permille
-        if index == _Obj.MODES_OF_OPERATION:
-            return self.mode
-        return None
+        attr = _LIVE_ATTRS.get(index)
+        if attr is None:
+            return None
+        value: int = getattr(self, attr)
+        return value
 
     # ------------------------------------------------------------------------------------------
     # SDO (canopen LocalNode callbacks; may run on the Notifier thread)
