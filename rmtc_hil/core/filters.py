@@ -22,18 +22,27 @@ from typing import Any
 Signal = Any  #: a float, or a numpy array of shape (n,) when n seeds step together
 
 
+def _positive(name: str, x: float) -> float:
+    if not x > 0.0:
+        raise ValueError(f"{name}: must be > 0, got {x}")
+    return float(x)
+
+
+def _pole(name: str, x: float) -> float:
+    """A pole (or forgetting factor): in [0, 1)."""
+    if not 0.0 <= x < 1.0:
+        raise ValueError(f"{name}: must be in [0, 1), got {x}")
+    return float(x)
+
+
 class VelocityFilter:
     """Filtered backward difference (39) of a sampled position."""
 
     __slots__ = ("_prev", "_primed", "period_s", "value", "w")
 
     def __init__(self, period_s: float, w: float = 0.3) -> None:
-        if not period_s > 0.0:
-            raise ValueError(f"period_s: must be > 0, got {period_s}")
-        if not 0.0 <= w < 1.0:
-            raise ValueError(f"w: must be in [0, 1), got {w}")
-        self.period_s = float(period_s)
-        self.w = float(w)
+        self.period_s = _positive("period_s", period_s)
+        self.w = _pole("w", w)
         self.value: Signal = 0.0
         self._prev: Signal = 0.0
         self._primed = False
@@ -61,12 +70,8 @@ class FirstOrderFilter:
     __slots__ = ("g", "p", "value")
 
     def __init__(self, g: float, p: float) -> None:
-        if not g > 0.0:
-            raise ValueError(f"g: must be > 0, got {g}")
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"p: must be in [0, 1), got {p}")
-        self.g = float(g)
-        self.p = float(p)
+        self.g = _positive("g", g)
+        self.p = _pole("p", p)
         self.value: Signal = 0.0
 
     @property
@@ -87,11 +92,10 @@ class SecondOrderFilter:
     __slots__ = ("n0", "n1", "p", "s1", "s2", "value")
 
     def __init__(self, n0: float, n1: float, p: float) -> None:
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"p: must be in [0, 1), got {p}")
+        p = _pole("p", p)
         self.n0 = float(n0)
         self.n1 = float(n1)
-        self.p = float(p)
+        self.p = p
         self.reset(0.0)
 
     @classmethod
