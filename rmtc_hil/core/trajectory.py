@@ -19,6 +19,7 @@ the start of the move (t = 0); before it the trajectory rests at y₀, after t_f
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,26 +46,26 @@ def _phi(x: float) -> float:
     return (math.log1p(x) - x) / (x * x)
 
 
-def _one_minus_exp_over_x(x: FloatArray) -> FloatArray:
-    """(1 − e^(−x))/x elementwise, → 1 at x = 0."""
+def _elementwise(x: FloatArray, series: Callable[[FloatArray], FloatArray],
+                 exact: Callable[[FloatArray], FloatArray]) -> FloatArray:
+    """``series`` where |x| < _SERIES_X, ``exact`` elsewhere (each sees only its own elements)."""
     out = np.empty_like(x)
     small = np.abs(x) < _SERIES_X
-    xs = x[small]
-    out[small] = 1.0 - xs / 2.0 + xs * xs / 6.0 - xs**3 / 24.0
-    xl = x[~small]
-    out[~small] = -np.expm1(-xl) / xl
+    out[small] = series(x[small])
+    out[~small] = exact(x[~small])
     return out
+
+
+def _one_minus_exp_over_x(x: FloatArray) -> FloatArray:
+    """(1 − e^(−x))/x elementwise, → 1 at x = 0."""
+    return _elementwise(x, lambda xs: 1.0 - xs / 2.0 + xs * xs / 6.0 - xs**3 / 24.0,
+                        lambda xl: -np.expm1(-xl) / xl)
 
 
 def _psi(x: FloatArray) -> FloatArray:
     """(x − 1 + e^(−x))/x² elementwise, → 1/2 at x = 0."""
-    out = np.empty_like(x)
-    small = np.abs(x) < _SERIES_X
-    xs = x[small]
-    out[small] = 0.5 - xs / 6.0 + xs * xs / 24.0 - xs**3 / 120.0
-    xl = x[~small]
-    out[~small] = (xl + np.expm1(-xl)) / (xl * xl)
-    return out
+    return _elementwise(x, lambda xs: 0.5 - xs / 6.0 + xs * xs / 24.0 - xs**3 / 120.0,
+                        lambda xl: (xl + np.expm1(-xl)) / (xl * xl))
 
 
 def _switching_velocity(a: float, b1: float, b2: float, d: float) -> float:
