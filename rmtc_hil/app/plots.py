@@ -52,6 +52,16 @@ def _tf(ax: Axes, t_f: float) -> None:
     ax.axvline(t_f, color="0.6", lw=0.8, ls=":")
 
 
+def _finish(fig: Figure, ax: Axes, xlabel: str, ylabel: str, title: str) -> Figure:
+    """The axis labels, grid and legend of a one-axes figure, and its title."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
 def run_figure(result: SimResult, title: str = "") -> Figure:
     """One run: end point vs MTT, tracking error, distance to target, u with ±u_max (and the fine
     stroke with ±R for the dual stage)."""
@@ -134,12 +144,7 @@ def mtt_phase_figure(curves: Sequence[tuple[str, Any, Any]], title: str) -> Figu
     ax = fig.subplots()
     for i, (label, y, v) in enumerate(curves):
         ax.plot(np.asarray(y) * MM, np.asarray(v) * MM, color=COLORS[i % len(COLORS)], lw=1.3, label=label)
-    ax.set_xlabel("position y [mm]")
-    ax.set_ylabel("velocity ẏ [mm/s]")
-    ax.grid(True, lw=0.3)
-    ax.legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    return fig
+    return _finish(fig, ax, "position y [mm]", "velocity ẏ [mm/s]", title)
 
 
 def mtt_time_figure(t: Any, curves: Sequence[tuple[str, Any, Any]], marks: Sequence[tuple[str, float]],
@@ -172,12 +177,7 @@ def errata_figure(t: Any, printed: Any, corrected: Any, target_m: float, title: 
     ax.plot(t, np.asarray(corrected) * MM, color=COLORS[0], lw=1.4, label="(14) corrected (docs/paper-notes.md)")
     ax.plot(t, np.asarray(printed) * MM, color=COLORS[3], lw=1.4, ls="--", label="(14) as printed")
     ax.axhline(target_m * MM, color="0.5", lw=0.8, ls=":", label="target D")
-    ax.set_xlabel("t [s] (deceleration phase t_s ≤ t ≤ t_f)")
-    ax.set_ylabel("position [mm]")
-    ax.grid(True, lw=0.3)
-    ax.legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    return fig
+    return _finish(fig, ax, "t [s] (deceleration phase t_s ≤ t ≤ t_f)", "position [mm]", title)
 
 
 def cases_figure(runs: Sequence[Sequence[SimResult]], row_labels: Sequence[str], case_labels: Sequence[str],
