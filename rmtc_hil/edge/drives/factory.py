@@ -126,13 +126,13 @@ def build_drives(cfg: DrivesConfig, transport: CanTransport) -> DriveGroup:
             )
             drives.append(Cia402Drive(a.name, a.node_id, transport, cfg.axis_scaling(a), master, opts))
     else:
+        oopts = ODriveOptions(  # the same for every axis: nothing in it is per axis
+            heartbeat_timeout_s=cfg.heartbeat_timeout_s,
+            configure_timeout_s=cfg.configure_timeout_s,
+            cycle_period_s=cfg.cycle_period_s,
+            firmware=cfg.odrive_firmware,
+        )
         for a in cfg.axes:
-            oopts = ODriveOptions(
-                heartbeat_timeout_s=cfg.heartbeat_timeout_s,
-                configure_timeout_s=cfg.configure_timeout_s,
-                cycle_period_s=cfg.cycle_period_s,
-                firmware=cfg.odrive_firmware,
-            )
             drives.append(ODriveDrive(a.name, a.node_id, transport, cfg.axis_scaling(a), oopts))
     return DriveGroup(cfg, transport, tuple(drives), master)
 
