@@ -39,7 +39,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from rmtc_hil.config.loader import field_
+from rmtc_hil.config.loader import check_named_nodes, field_
 from rmtc_hil.config.scaling import default_scaling_path, load_scaling
 from rmtc_hil.core.protocol.odrive import OdriveFirmware
 from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily, ScalingTable
@@ -180,14 +180,7 @@ class DrivesConfig:
     def _validate(self) -> None:
         if self.channel is not None:
             check_channel(self.channel)
-        if not self.axes:
-            raise ValueError("axes: at least one axis is required")
-        names = [a.name for a in self.axes]
-        if len(set(names)) != len(names):
-            raise ValueError(f"axes: axis names must be unique, got {names}")
-        ids = [a.node_id for a in self.axes]
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"axes: node ids must be unique, got {ids}")
+        _, ids = check_named_nodes("axes", "axis", self.axes)
         lo, hi = (1, 127) if self.protocol is DriveProtocol.CIA402 else (0, 63)
         for i, a in enumerate(self.axes):
             if not lo <= a.node_id <= hi:

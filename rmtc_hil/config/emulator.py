@@ -30,7 +30,7 @@ import enum
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rmtc_hil.config.loader import field_, load
+from rmtc_hil.config.loader import check_named_nodes, field_, load
 from rmtc_hil.config.scaling import default_scaling_path, load_scaling
 from rmtc_hil.core.plant import StageParams
 from rmtc_hil.core.protocol.odrive import OdriveFirmware, firmware_spec
@@ -234,14 +234,7 @@ class EmulatorConfig:
             self.resolved_timing.validate_for(self.period_s)
         except ValueError as exc:
             raise ValueError(f"timing.{exc}") from None
-        if not self.stages:
-            raise ValueError("stages: at least one stage is required")
-        names = [s.name for s in self.stages]
-        if len(set(names)) != len(names):
-            raise ValueError(f"stages: stage names must be unique, got {names}")
-        ids = [s.node_id for s in self.stages]
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"stages: node ids must be unique, got {ids}")
+        names, ids = check_named_nodes("stages", "stage", self.stages)
         lo = 1 if self.family is DriveFamily.CIA402 else 0
         hi = 127 if self.family is DriveFamily.CIA402 else 63
         for i, s in enumerate(self.stages):

@@ -20,7 +20,7 @@ import enum
 import math
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
@@ -206,6 +206,21 @@ def _keyed_error(msg: str, file: str | None, prefix: str) -> ConfigError:
     if sep and " " not in sub and sub.replace("_", "").replace(".", "").isalnum():
         return ConfigError(rest, file=file, key=f"{prefix}.{sub}" if prefix else sub)
     return ConfigError(msg, file=file, key=prefix or None)
+
+
+def check_named_nodes(key: str, noun: str, items: Sequence[Any]) -> tuple[list[str], list[int]]:
+    """For a ``_validate``: ValueError ``"<key>: ..."`` unless ``items`` (the axes of a drives section,
+    the stages of an emulator: each with ``name`` and ``node_id``) has at least one ``noun`` and
+    their names and node ids are unique; their names and node ids."""
+    if not items:
+        raise ValueError(f"{key}: at least one {noun} is required")
+    names = [item.name for item in items]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{key}: {noun} names must be unique, got {names}")
+    ids = [item.node_id for item in items]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"{key}: node ids must be unique, got {ids}")
+    return names, ids
 
 
 #: limits on a config file: its size, its nesting, and how many nodes its aliases may expand to
