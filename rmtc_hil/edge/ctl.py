@@ -108,23 +108,25 @@ class CtlRequest:
         self.reply = {"ok": False, "cmd": self.cmd.value, "error": error, **fields}
         self._event.set()
 
-    def _take(self) -> bool:
+    def _leave_queue(self, state: int) -> bool:
+        """Queued -> ``state``; False if the loop took it or the client withdrew it already."""
         with self._lock:
             if self._state == _QUEUED:
-                self._state = _TAKEN
+                self._state = state
                 return True
             return False
+
+    def _take(self) -> bool:
+        """The loop takes the request (True: it is the loop's to answer)."""
+        return self._leave_queue(_TAKEN)
 
     @property
     def expired(self) -> bool:
         return self.deadline_unix_s is not None and time.time() > self.deadline_unix_s
 
     def _withdraw(self) -> bool:
-        with self._lock:
-            if self._state == _QUEUED:
-                self._state = _WITHDRAWN
-                return True
-            return False
+        """The server withdraws the request (True: the loop will not apply it)."""
+        return self._leave_queue(_WITHDRAWN)
 
 
 def parse_request(line: bytes | str) -> CtlRequest:
