@@ -76,6 +76,15 @@ def open_bus(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
         raise BusError(f"cannot open CAN interface {interface!r} channel {channel!r}: {exc}") from None
 
 
+def _take_due(delayed: list[tuple[int, int, bytes]], cycle: int) -> list[tuple[int, int, bytes]]:
+    """The delayed frames (release cycle, id or stage, data) due by ``cycle``, in order, taken out of
+    ``delayed`` (in place: frames delayed meanwhile join the ones kept)."""
+    due = [e for e in delayed if e[0] <= cycle]
+    if due:
+        delayed[:] = [e for e in delayed if e[0] > cycle]
+    return due
+
+
 class Emulator:
     """Emulated drives of ``config`` on ``bus``. Not thread-safe except where documented."""
 
@@ -311,11 +320,7 @@ class Emulator:
     def _release_rx(self, now_ns: int) -> None:
         if not self._rx_delayed:
             return
-        due = [e for e in self._rx_delayed if e[0] <= self.cycle]
-        if not due:
-            return
-        self._rx_delayed = [e for e in self._rx_delayed if e[0] > self.cycle]
-        for _, stage, data in due:
+        for _, stage, data in _take_due(self._rx_delayed, self.cycle):
             if self.cia402:
                 d = self.cia402[stage]
                 d.handle(d.rpdo_id, data, now_ns)
@@ -326,11 +331,7 @@ class Emulator:
     def _release_tx(self) -> None:
         if not self._tx_delayed:
             return
-        due = [e for e in self._tx_delayed if e[0] <= self.cycle]
-        if not due:
-            return
-        self._tx_delayed = [e for e in self._tx_delayed if e[0] > self.cycle]
-        for _, arb, data in due:
+        for _, arb, data in _take_due(self._tx_delayed, self.cycle):
             self.send(arb, data)
 
     def _update_faults(self) -> None:
