@@ -317,15 +317,21 @@ def _table(*specs: MessageSpec) -> dict[CommandId, MessageSpec]:
     return {s.cmd: s for s in specs}
 
 
+#: the same in both versions (and in the same place of both tables): the axis state, the controller
+#: mode and the two cyclic messages
+_COMMON_MESSAGES = (
+    MessageSpec(CommandId.SET_AXIS_STATE, "Set_Axis_State", 4, "host", False),
+    MessageSpec(CommandId.GET_ENCODER_ESTIMATES, "Get_Encoder_Estimates", 8, "axis", True),
+    MessageSpec(CommandId.SET_CONTROLLER_MODE, "Set_Controller_Mode", 8, "host", False),
+    MessageSpec(CommandId.SET_INPUT_TORQUE, "Set_Input_Torque", 4, "host", False),
+)
+
 #: firmware 0.6.x (drivers/odrive/odrive-cansimple-0.6.10.dbc; DLC = the bytes the signals occupy)
 MESSAGES: dict[CommandId, MessageSpec] = _table(
     MessageSpec(CommandId.HEARTBEAT, "Heartbeat", 8, "axis", True),
     MessageSpec(CommandId.ESTOP, "Estop", 0, "host", False),
     MessageSpec(CommandId.GET_ERROR, "Get_Error", 8, "axis", True),
-    MessageSpec(CommandId.SET_AXIS_STATE, "Set_Axis_State", 4, "host", False),
-    MessageSpec(CommandId.GET_ENCODER_ESTIMATES, "Get_Encoder_Estimates", 8, "axis", True),
-    MessageSpec(CommandId.SET_CONTROLLER_MODE, "Set_Controller_Mode", 8, "host", False),
-    MessageSpec(CommandId.SET_INPUT_TORQUE, "Set_Input_Torque", 4, "host", False),
+    *_COMMON_MESSAGES,
     MessageSpec(CommandId.CLEAR_ERRORS, "Clear_Errors", 1, "host", False),
     MessageSpec(CommandId.GET_TORQUES, "Get_Torques", 8, "axis", True),
 )
@@ -338,10 +344,7 @@ MESSAGES_05: dict[CommandId, MessageSpec] = _table(
     MessageSpec(CommandId.ESTOP, "Estop", 0, "host", False),
     MessageSpec(CommandId.GET_MOTOR_ERROR, "Get_Motor_Error", 8, "axis", True),
     MessageSpec(CommandId.GET_ENCODER_ERROR, "Get_Encoder_Error", 8, "axis", True),
-    MessageSpec(CommandId.SET_AXIS_STATE, "Set_Axis_State", 4, "host", False),
-    MessageSpec(CommandId.GET_ENCODER_ESTIMATES, "Get_Encoder_Estimates", 8, "axis", True),
-    MessageSpec(CommandId.SET_CONTROLLER_MODE, "Set_Controller_Mode", 8, "host", False),
-    MessageSpec(CommandId.SET_INPUT_TORQUE, "Set_Input_Torque", 4, "host", False),
+    *_COMMON_MESSAGES,
     MessageSpec(CommandId.CLEAR_ERRORS, "Clear_Errors", 0, "host", False),
     MessageSpec(CommandId.GET_CONTROLLER_ERROR, "Get_Controller_Error", 8, "axis", True),
 )
