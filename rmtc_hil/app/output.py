@@ -8,14 +8,14 @@ import sys
 from typing import Any
 
 
-def _clean(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
     """Make numpy scalars/arrays and non-finite floats JSON-safe (NaN/inf -> null)."""
     if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
+        return [json_safe(v) for v in obj]
     if hasattr(obj, "tolist"):
-        return _clean(obj.tolist())
+        return json_safe(obj.tolist())
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
@@ -23,7 +23,7 @@ def _clean(obj: Any) -> Any:
 
 def print_json(obj: dict[str, Any]) -> None:
     """Print ``obj`` as one JSON object on stdout."""
-    sys.stdout.write(json.dumps(_clean(obj), sort_keys=False) + "\n")
+    sys.stdout.write(json.dumps(json_safe(obj), sort_keys=False) + "\n")
     sys.stdout.flush()
 
 

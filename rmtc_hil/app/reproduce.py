@@ -9,30 +9,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
-from typing import Any
 
-from rmtc_hil.app.output import info
+from rmtc_hil.app.output import info, json_safe
 from rmtc_hil.app.plots import save
 from rmtc_hil.app.report import FULL_SEEDS, QUICK_SEEDS, build_report, figures, render_markdown, results_json
 from rmtc_hil.errors import UsageError
 
 REPORT_NAME = "README.md"
 REPORT_TITLE = "# Reproduction of the paper's simulation section"  #: the report's first line
-
-
-def _jsonable(obj: Any) -> Any:
-    """numpy scalars -> Python, non-finite floats -> null."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if hasattr(obj, "item"):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def write_report(out: str | Path, *, quick: bool = False) -> Path:
@@ -61,7 +46,7 @@ def write_report(out: str | Path, *, quick: bool = False) -> Path:
     path = out_dir / REPORT_NAME
     try:
         path.write_text(render_markdown(rep), encoding="utf-8")
-        (out_dir / "results.json").write_text(json.dumps(_jsonable(results_json(rep)), indent=1) + "\n",
+        (out_dir / "results.json").write_text(json.dumps(json_safe(results_json(rep)), indent=1) + "\n",
                                               encoding="utf-8")
     except OSError as exc:
         raise UsageError(f"--out: cannot write into {out_dir}: {exc.strerror or exc}") from None
