@@ -107,6 +107,21 @@ class Host(Protocol):
     def count(self, key: str, n: int = 1) -> None: ...
 
 
+class EmulatedNode:
+    """What every emulated drive is: the node of stage ``index`` on its host's bus, with the stage's
+    scaling, a lock for the state its frames change, and whether it has booted. A protocol subclass
+    checks ``node_id`` against its id range and adds its options, frames and state."""
+
+    def __init__(self, host: Host, index: int, name: str, node_id: int, scaling: AxisScaling) -> None:
+        self.host = host
+        self.index = index
+        self.name = name
+        self.node_id = node_id
+        self.scaling = scaling
+        self._lock = threading.Lock()
+        self.booted = False
+
+
 def _pdo_map_struct(entries: tuple[tuple[int, int, int], ...], od: Any) -> tuple[list[Any], int]:
     """OD variables of a mapping and the total byte length."""
     variables = []
@@ -129,7 +144,7 @@ def _pdo_map_struct(entries: tuple[tuple[int, int, int], ...], od: Any) -> tuple
     return variables, nbits // 8
 
 
-class EmulatedCia402Drive:
+class EmulatedCia402Drive(EmulatedNode):
     """One CiA 402 node. Feed it frames with :meth:`handle`; it sends through its host."""
 
     def __init__(
@@ -145,13 +160,8 @@ class EmulatedCia402Drive:
         inline_sdo: bool,
         eds: str | Path | None = None,
     ) -> None:
-        self.host = host
-        self.index = index
-        self.name = name
-        self.node_id = co.check_node_id(node_id)
-        self.scaling = scaling
+        super().__init__(host, index, name, co.check_node_id(node_id), scaling)
         self.options = options
-        self._lock = threading.Lock()
         self.local = canopen.LocalNode(node_id, str(eds or options.eds or DEFAULT_EDS))
         # We produce heartbeats and follow NMT ourselves: keep LocalNode's NmtSlave (its own
         # send_periodic heartbeat thread, its NMT subscription) out of the picture.
@@ -174,7 +184,6 @@ class EmulatedCia402Drive:
         #: identifiers this drive consumes besides NMT and SYNC (mutated when PDO COB-IDs change)
         self.rx_ids: set[int] = set()
         self._tpdo_msg = can.Message(arbitration_id=0, data=bytearray(co.TPDO1_DLC), is_extended_id=False)
-        self.booted = False
         self.emcy_log: list[tuple[int, int]] = []  #: (error code, error register) of every EMCY sent
         self._reset_application()
 

@@ -34,15 +34,13 @@ Behaviour, as the firmware does it:
 
 from __future__ import annotations
 
-import threading
-
 import can
 
 from rmtc_hil.config.emulator import OdriveOptions
 from rmtc_hil.core.protocol import odrive as od
 from rmtc_hil.core.protocol.odrive import AxisError05, MotorError05, OdriveFirmware
 from rmtc_hil.core.protocol.scaling import AxisScaling
-from rmtc_hil.edge.emulator.cia402_node import Host
+from rmtc_hil.edge.emulator.cia402_node import EmulatedNode, Host
 from rmtc_hil.errors import ProtocolError
 
 _HOST_COMMANDS = (
@@ -66,21 +64,16 @@ _CALIBRATION_STATES = (
 )
 
 
-class EmulatedOdriveAxis:
+class EmulatedOdriveAxis(EmulatedNode):
     """One ODrive axis. Feed it frames with :meth:`handle`; it sends through its host."""
 
     def __init__(
         self, host: Host, index: int, name: str, node_id: int, scaling: AxisScaling, options: OdriveOptions
     ) -> None:
-        self.host = host
-        self.index = index
-        self.name = name
-        self.node_id = od.check_node_id(node_id)
-        self.scaling = scaling
+        super().__init__(host, index, name, od.check_node_id(node_id), scaling)
         self.options = options
         self.spec = od.firmware_spec(options.firmware)
         self.firmware = self.spec.firmware
-        self._lock = threading.Lock()
         self.torque_id = od.arbitration_id(node_id, od.CommandId.SET_INPUT_TORQUE)
         self.heartbeat_id = od.arbitration_id(node_id, od.CommandId.HEARTBEAT)
         self.encoder_id = od.arbitration_id(node_id, od.CommandId.GET_ENCODER_ESTIMATES)
@@ -99,7 +92,6 @@ class EmulatedOdriveAxis:
         self.procedure_result = int(od.ProcedureResult.SUCCESS)
         self.input_torque_nm = 0.0
         self.applied_torque_nm = 0.0
-        self.booted = False
         self._next_hb_ns: int | None = None
         self._last_feed_ns: int | None = None
         self._watchdog_ns = int(options.watchdog_timeout_s * 1e9)
