@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum, IntEnum
 
@@ -899,32 +900,32 @@ def sdo_address(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     return index, sub
 
 
-def decode_sdo_request(data: bytes | bytearray | memoryview) -> SdoMessage:
-    """Decode a client -> server frame (COB-ID 0x600 + node): what an emulated drive receives."""
-    _need_len(data, SDO_DLC, "SDO request")
+def _decode_sdo(data: bytes | bytearray | memoryview, what: str, carrying: tuple[int, SdoKind],
+                bare: tuple[int, SdoKind]) -> SdoMessage:
+    """An expedited SDO frame: an abort, the command (``(specifier, kind)``) that carries a value, or
+    the one that carries none; ``what`` ("request" / "response") names it in errors."""
+    _need_len(data, SDO_DLC, f"SDO {what}")
     cmd, index, sub = _SDO_HEAD.unpack_from(data)
     rest = bytes(data[4:8])
     if cmd == SDO_ABORT:
         return SdoMessage(SdoKind.ABORT, index, sub, abort_code=_SDO_U32.unpack(rest)[0])
-    if cmd & 0xE0 == SDO_CCS_DOWNLOAD:
-        return SdoMessage(SdoKind.DOWNLOAD_REQUEST, index, sub, _expedited_payload(cmd, rest))
-    if cmd & 0xE0 == SDO_CCS_UPLOAD:
-        return SdoMessage(SdoKind.UPLOAD_REQUEST, index, sub)
-    raise ProtocolError(f"SDO request command byte 0x{cmd:02X} not supported (expedited only)")
+    if cmd & 0xE0 == carrying[0]:
+        return SdoMessage(carrying[1], index, sub, _expedited_payload(cmd, rest))
+    if cmd & 0xE0 == bare[0]:
+        return SdoMessage(bare[1], index, sub)
+    raise ProtocolError(f"SDO {what} command byte 0x{cmd:02X} not supported (expedited only)")
+
+
+def decode_sdo_request(data: bytes | bytearray | memoryview) -> SdoMessage:
+    """Decode a client -> server frame (COB-ID 0x600 + node): what an emulated drive receives."""
+    return _decode_sdo(data, "request", (SDO_CCS_DOWNLOAD, SdoKind.DOWNLOAD_REQUEST),
+                       (SDO_CCS_UPLOAD, SdoKind.UPLOAD_REQUEST))
 
 
 def decode_sdo_response(data: bytes | bytearray | memoryview) -> SdoMessage:
     """Decode a server -> client frame (COB-ID 0x580 + node): what the host receives."""
-    _need_len(data, SDO_DLC, "SDO response")
-    cmd, index, sub = _SDO_HEAD.unpack_from(data)
-    rest = bytes(data[4:8])
-    if cmd == SDO_ABORT:
-        return SdoMessage(SdoKind.ABORT, index, sub, abort_code=_SDO_U32.unpack(rest)[0])
-    if cmd & 0xE0 == SDO_SCS_DOWNLOAD:
-        return SdoMessage(SdoKind.DOWNLOAD_RESPONSE, index, sub)
-    if cmd & 0xE0 == SDO_SCS_UPLOAD:
-        return SdoMessage(SdoKind.UPLOAD_RESPONSE, index, sub, _expedited_payload(cmd, rest))
-    raise ProtocolError(f"SDO response command byte 0x{cmd:02X} not supported (expedited only)")
+    return _decode_sdo(data, "response", (SDO_SCS_UPLOAD, SdoKind.UPLOAD_RESPONSE),
+                       (SDO_SCS_DOWNLOAD, SdoKind.DOWNLOAD_RESPONSE))
 
 
 _VALUE_STRUCTS: dict[DataType, struct.Struct] = {
@@ -972,6 +973,26 @@ Cia402Payload = (
 )
 
 
+def _decode_time(data: bytes | bytearray | memoryview) -> bytes:
+    _need_len(data, 6, "TIME")
+    return bytes(data)
+
+
+_FrameDecoder = Callable[[bytes | bytearray | memoryview], Cia402Payload]
+#: the payload decoder of each kind of frame this codec maps (PDOs 2..4 have none)
+_FRAME_DECODERS: dict[FrameKind, _FrameDecoder] = {
+    FrameKind.TPDO1: decode_tpdo1,
+    FrameKind.RPDO1: decode_rpdo1,
+    FrameKind.SYNC: decode_sync,
+    FrameKind.HEARTBEAT: decode_heartbeat,
+    FrameKind.EMCY: decode_emcy,
+    FrameKind.NMT: decode_nmt,
+    FrameKind.SDO_RX: decode_sdo_request,
+    FrameKind.SDO_TX: decode_sdo_response,
+    FrameKind.TIME: _decode_time,
+}
+
+
 def decode_frame(cob: int, data: bytes | bytearray | memoryview) -> tuple[FrameKind, int, Cia402Payload]:
     """(kind, node id, payload) for any frame of the table.
 
@@ -981,23 +1002,7 @@ def decode_frame(cob: int, data: bytes | bytearray | memoryview) -> tuple[FrameK
     PDOs 2..4 have no mapping here: UnknownFrameError.
     """
     kind, node = classify(cob)
-    if kind is FrameKind.TPDO1:
-        return kind, node, decode_tpdo1(data)
-    if kind is FrameKind.RPDO1:
-        return kind, node, decode_rpdo1(data)
-    if kind is FrameKind.SYNC:
-        return kind, node, decode_sync(data)
-    if kind is FrameKind.HEARTBEAT:
-        return kind, node, decode_heartbeat(data)
-    if kind is FrameKind.EMCY:
-        return kind, node, decode_emcy(data)
-    if kind is FrameKind.NMT:
-        return kind, node, decode_nmt(data)
-    if kind is FrameKind.SDO_RX:
-        return kind, node, decode_sdo_request(data)
-    if kind is FrameKind.SDO_TX:
-        return kind, node, decode_sdo_response(data)
-    if kind is FrameKind.TIME:
-        _need_len(data, 6, "TIME")
-        return kind, node, bytes(data)
-    raise UnknownFrameError(f"COB-ID 0x{cob:03X} ({kind.name}) has no mapping in this codec")
+    decoder = _FRAME_DECODERS.get(kind)
+    if decoder is None:
+        raise UnknownFrameError(f"COB-ID 0x{cob:03X} ({kind.name}) has no mapping in this codec")
+    return kind, node, decoder(data)

@@ -71,6 +71,19 @@ _PDO_OBJECTS = (_Obj.RPDO1_COMM, _Obj.RPDO1_MAPPING, _Obj.TPDO1_COMM, _Obj.TPDO1
 _READ_ONLY_OBJECTS = (_Obj.STATUSWORD, _Obj.POSITION_ACTUAL, _Obj.VELOCITY_ACTUAL, _Obj.MODES_OF_OPERATION_DISPLAY,
                       _Obj.TORQUE_ACTUAL)
 
+#: objects answered from the drive state, not the object dictionary: the attribute that holds each
+_LIVE_ATTRS: dict[int, str] = {
+    _Obj.STATUSWORD: "statusword",
+    _Obj.POSITION_ACTUAL: "position_counts",
+    _Obj.VELOCITY_ACTUAL: "velocity_counts_s",
+    _Obj.MODES_OF_OPERATION_DISPLAY: "mode_display",
+    _Obj.TORQUE_ACTUAL: "torque_actual_permille",
+    _Obj.ERROR_REGISTER: "error_register",
+    _Obj.CONTROLWORD: "controlword",
+    _Obj.TARGET_TORQUE: "target_permille",
+    _Obj.MODES_OF_OPERATION: "mode",
+}
+
 _DEFAULT_TPDO = tuple((o.index, o.subindex, o.bit_length) for o in co.TPDO1_MAPPING)
 _DEFAULT_RPDO = tuple((o.index, o.subindex, o.bit_length) for o in co.RPDO1_MAPPING)
 _U32 = struct.Struct("<I")
@@ -92,6 +105,21 @@ class Host(Protocol):
     def heartbeat_lost(self, stage: int) -> bool: ...
 
     def count(self, key: str, n: int = 1) -> None: ...
+
+
+class EmulatedNode:
+    """What every emulated drive is: the node of stage ``index`` on its host's bus, with the stage's
+    scaling, a lock for the state its frames change, and whether it has booted. A protocol subclass
+    checks ``node_id`` against its id range and adds its options, frames and state."""
+
+    def __init__(self, host: Host, index: int, name: str, node_id: int, scaling: AxisScaling) -> None:
+        self.host = host
+        self.index = index
+        self.name = name
+        self.node_id = node_id
+        self.scaling = scaling
+        self._lock = threading.Lock()
+        self.booted = False
 
 
 def _pdo_map_struct(entries: tuple[tuple[int, int, int], ...], od: Any) -> tuple[list[Any], int]:
@@ -116,7 +144,7 @@ def _pdo_map_struct(entries: tuple[tuple[int, int, int], ...], od: Any) -> tuple
     return variables, nbits // 8
 
 
-class EmulatedCia402Drive:
+class EmulatedCia402Drive(EmulatedNode):
     """One CiA 402 node. Feed it frames with :meth:`handle`; it sends through its host."""
 
     def __init__(
@@ -132,13 +160,8 @@ class EmulatedCia402Drive:
         inline_sdo: bool,
         eds: str | Path | None = None,
     ) -> None:
-        self.host = host
-        self.index = index
-        self.name = name
-        self.node_id = co.check_node_id(node_id)
-        self.scaling = scaling
+        super().__init__(host, index, name, co.check_node_id(node_id), scaling)
         self.options = options
-        self._lock = threading.Lock()
         self.local = canopen.LocalNode(node_id, str(eds or options.eds or DEFAULT_EDS))
         # We produce heartbeats and follow NMT ourselves: keep LocalNode's NmtSlave (its own
         # send_periodic heartbeat thread, its NMT subscription) out of the picture.
@@ -161,7 +184,6 @@ class EmulatedCia402Drive:
         #: identifiers this drive consumes besides NMT and SYNC (mutated when PDO COB-IDs change)
         self.rx_ids: set[int] = set()
         self._tpdo_msg = can.Message(arbitration_id=0, data=bytearray(co.TPDO1_DLC), is_extended_id=False)
-        self.booted = False
         self.emcy_log: list[tuple[int, int]] = []  #: (error code, error register) of every EMCY sent
         self._reset_application()
 
@@ -290,25 +312,11 @@ class EmulatedCia402Drive:
         return self.scaling.counts_s_from_velocity_m_s(self.host.bank.plants[self.index].velocity_mps)
 
     def _live(self, index: int, sub: int) -> int | None:
-        if index == _Obj.STATUSWORD:
-            return self.statusword
-        if index == _Obj.POSITION_ACTUAL:
-            return self.position_counts
-        if index == _Obj.VELOCITY_ACTUAL:
-            return self.velocity_counts_s
-        if index == _Obj.MODES_OF_OPERATION_DISPLAY:
-            return self.mode_display
-        if index == _Obj.TORQUE_ACTUAL:
-            return self.torque_actual_permille
-        if index == _Obj.ERROR_REGISTER:
-            return self.error_register
-        if index == _Obj.CONTROLWORD:
-            return self.controlword
-        if index == _Obj.TARGET_TORQUE:
-            return self.target_permille
-        if index == _Obj.MODES_OF_OPERATION:
-            return self.mode
-        return None
+        attr = _LIVE_ATTRS.get(index)
+        if attr is None:
+            return None
+        value: int = getattr(self, attr)
+        return value
 
     # ------------------------------------------------------------------------------------------
     # SDO (canopen LocalNode callbacks; may run on the Notifier thread)
