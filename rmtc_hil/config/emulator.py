@@ -15,6 +15,7 @@ YAML -> frozen dataclasses through :func:`rmtc_hil.config.loader.load` (unknown 
         scaling: coarse         # an axis of drivers/<family>/scaling.yaml, or an inline AxisScaling mapping
         noise_std_m: 1.0e-6
         travel_limits_m: null   # hard stops [lo, hi] (the fine stage's ±R)
+        polarity_reversed: false  # true: + torque moves the stage − (a miswired rig, for `check --pulse`)
     cia402: {...}               # Cia402Options
     odrive: {...}               # OdriveOptions
     faults: [...]               # FaultSpec schedule
@@ -140,6 +141,9 @@ class StageConfig:
     noise_std_m: float = field_(0.0, ge=0)
     quantise: bool = True  #: round the encoder sample to one count of the scaling
     travel_limits_m: tuple[float, float] | None = None  #: inelastic hard stops [lo, hi]
+    #: a misconfigured rig: the drive's torque and its encoder disagree in sign (motor or encoder wired the
+    #: other way round), so a + torque moves the reported position −; what ``rmtc-hil check --pulse`` finds
+    polarity_reversed: bool = False
 
     def _validate(self) -> None:
         check_stage_name(self.name)

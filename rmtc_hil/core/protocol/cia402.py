@@ -185,6 +185,7 @@ OD_MOTOR_RATED_TORQUE = _o(0x6076, 0, U32, "Motor rated torque")  # mN·m
 OD_TORQUE_ACTUAL = _o(0x6077, 0, I16, "Torque actual value")  # per mille
 OD_SOFTWARE_POSITION_LIMIT_MIN = _o(0x607D, 1, I32, "Min position limit")  # counts
 OD_SOFTWARE_POSITION_LIMIT_MAX = _o(0x607D, 2, I32, "Max position limit")  # counts
+OD_POLARITY = _o(0x607E, 0, U8, "Polarity")  # bit 7 position, bit 6 velocity reversed
 OD_POSITION_ENCODER_RESOLUTION_INCREMENTS = _o(0x608F, 1, U32, "Encoder increments")
 OD_POSITION_ENCODER_RESOLUTION_REVOLUTIONS = _o(0x608F, 2, U32, "Motor revolutions")
 OD_GEAR_RATIO_MOTOR_REVS = _o(0x6091, 1, U32, "Motor revolutions")
@@ -200,6 +201,33 @@ OBJECTS: tuple[ObjectEntry, ...] = tuple(v for k, v in dict(globals()).items() i
 RPDO1_MAPPING: tuple[ObjectEntry, ...] = (OD_CONTROLWORD, OD_TARGET_TORQUE)
 TPDO1_MAPPING: tuple[ObjectEntry, ...] = (OD_STATUSWORD, OD_POSITION_ACTUAL)
 PDO_TRANSMISSION_SYNC_EVERY = 1  #: transmission type 1: synchronous, every SYNC
+PDO_COB_ID_NOT_VALID = 0x80000000  #: PDO COB-ID bit 31: the PDO does not exist / is not valid (CiA 301)
+PDO_COB_ID_MASK = 0x7FF  #: the 11-bit identifier in a PDO COB-ID entry
+DEVICE_PROFILE_402 = 402  #: 0x1000 device type, low 16 bits: the device profile number of a drive
+POLARITY_POSITION = 0x80  #: 0x607E bit 7: position demand and actual values multiplied by −1 (CiA 402-2)
+POLARITY_VELOCITY = 0x40  #: 0x607E bit 6: velocity demand and actual values multiplied by −1
+CONSUMER_HEARTBEAT_NODE_SHIFT = 16  #: 0x1016:n = node id << 16 | time in ms (CiA 301 §7.5.2.33)
+CONSUMER_HEARTBEAT_TIME_MASK = 0xFFFF
+
+
+def pdo_mapping_entry(count: ObjectEntry, i: int) -> ObjectEntry:
+    """Sub-index ``i`` (1..8) of the PDO mapping object whose sub-index 0 is ``count``
+    (e.g. ``pdo_mapping_entry(OD_TPDO1_MAPPING_COUNT, 2)`` is 0x1A00:2, UNSIGNED32)."""
+    if count.subindex != 0 or not 1 <= i <= 8:
+        raise ValueRangeError(f"PDO mapping entry {i} of 0x{count.index:04X}:{count.subindex} does not exist")
+    return ObjectEntry(count.index, i, DataType.UNSIGNED32, f"{count.name.split(' number')[0]} mapped object {i}")
+
+
+def encode_consumer_heartbeat(node_id: int, time_ms: int) -> int:
+    """The UNSIGNED32 of a consumer heartbeat entry 0x1016:n: watch ``node_id`` with ``time_ms``."""
+    if not 0 <= node_id <= NODE_ID_MAX or not 0 <= time_ms <= CONSUMER_HEARTBEAT_TIME_MASK:
+        raise ValueRangeError(f"consumer heartbeat node {node_id!r} / {time_ms!r} ms out of range")
+    return (node_id << CONSUMER_HEARTBEAT_NODE_SHIFT) | time_ms
+
+
+def decode_consumer_heartbeat(value: int) -> tuple[int, int]:
+    """(node id, time ms) of a consumer heartbeat entry; time 0 = not monitored."""
+    return (value >> CONSUMER_HEARTBEAT_NODE_SHIFT) & NODE_ID_MAX, value & CONSUMER_HEARTBEAT_TIME_MASK
 
 _RPDO1 = struct.Struct("<Hh")  # controlword u16, target torque i16
 _TPDO1 = struct.Struct("<Hi")  # statusword u16, position actual i32

@@ -12,7 +12,8 @@ What it does, as a real drive would (CiA 301 v4.2, CiA 402-2):
   0x6061 mode display, 0x6077 torque actual, 0x1001 error register, 0x6040 last controlword) are
   answered from the drive state. Writes act: 0x6040 controlword (the state machine), 0x6060 mode,
   0x6071 target torque, 0x6072 max torque, 0x6076 rated torque, 0x605A quick stop option,
-  0x607D software position limits, 0x1016 consumer / 0x1017 producer heartbeat time, 0x1400/0x1600
+  0x607D software position limits, 0x607E polarity (bit 7: 0x6064 and TPDO1 position × −1, bit 6:
+  0x606C × −1; torque is not affected), 0x1016 consumer / 0x1017 producer heartbeat time, 0x1400/0x1600
   and 0x1800/0x1A00 (RPDO1/TPDO1 COB-ID incl. bit 31 "not valid", transmission type, mapping).
 - **Modes** (0x6060): 10 (CST) is the only mode with motion. The other modes advertised in 0x6502
   (8 CSP, 9 CSV) and 0 (no mode) are accepted and displayed in 0x6061 but apply no torque; any
@@ -243,6 +244,8 @@ class EmulatedCia402Drive:
         self.limit_min = self._od_int(0x607D, 1, override)
         self.limit_max = self._od_int(0x607D, 2, override)
         self.quick_stop_code = self._od_int(0x605A, 0, override)
+        pol = co.OD_POLARITY
+        self.polarity = self._od_int(pol.index, pol.subindex, override) if pol.index in self.local.object_dictionary else 0
 
     def _mapping(self, map_index: int, override: tuple[int, int, bytes] | None) -> tuple[tuple[int, int, int], ...]:
         n = self._od_int(map_index, 0, override)
@@ -286,11 +289,15 @@ class EmulatedCia402Drive:
 
     @property
     def position_counts(self) -> int:
-        return self.scaling.counts_from_position_m(self.host.bank.sample_m[self.index])
+        """0x6064 (and TPDO1): the encoder sample in counts, × −1 with 0x607E bit 7 (position polarity)."""
+        c = self.scaling.counts_from_position_m(self.host.bank.sample_m[self.index])
+        return -c if self.polarity & co.POLARITY_POSITION else c
 
     @property
     def velocity_counts_s(self) -> int:
-        return self.scaling.counts_s_from_velocity_m_s(self.host.bank.plants[self.index].velocity_mps)
+        """0x606C, × −1 with 0x607E bit 6 (velocity polarity)."""
+        c = self.scaling.counts_s_from_velocity_m_s(self.host.bank.plants[self.index].velocity_mps)
+        return -c if self.polarity & co.POLARITY_VELOCITY else c
 
     def _live(self, index: int, sub: int) -> int | None:
         if index == 0x6041:
@@ -341,7 +348,7 @@ class EmulatedCia402Drive:
                 self._set_mode(int(value))
             elif index == 0x6071:
                 self.target_permille = int(value)
-            elif index in (0x6072, 0x6076, 0x607D, 0x605A):
+            elif index in (0x6072, 0x6076, 0x607D, 0x605A, co.OD_POLARITY.index):
                 self._read_app_config(ov)
             elif index in (0x1016, 0x1017):
                 self._read_heartbeat_config(ov)

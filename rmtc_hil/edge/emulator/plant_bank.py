@@ -47,6 +47,8 @@ class PlantBank:
         ]
         n = len(self.plants)
         self.u_v: list[float] = [0.0] * n
+        #: −1 for a stage whose torque and encoder disagree in sign (``polarity_reversed``), else +1
+        self.input_sign: list[float] = [-1.0 if s.polarity_reversed else 1.0 for s in config.stages]
         #: last encoder sample of each stage [m] (before any sample: the true position, quantised)
         self.sample_m: list[float] = [
             Encoder(0.0, e.resolution_m).measure(p.position_m) for e, p in zip(self.encoders, self.plants, strict=True)
@@ -66,12 +68,12 @@ class PlantBank:
         """Advance every stage by ``dt_s`` with ``u_v`` held."""
         if dt_s <= 0.0:
             return
+        u, sign = self.u_v, self.input_sign
         if self.dual is not None:
-            self.dual.step(self.u_v[0], self.u_v[1], dt_s)
+            self.dual.step(sign[0] * u[0], sign[1] * u[1], dt_s)
         else:
-            u = self.u_v
             for i, p in enumerate(self.plants):
-                p.step(u[i], dt_s)
+                p.step(sign[i] * u[i], dt_s)
         self.time_s += dt_s
 
     def sample(self, i: int) -> float:
