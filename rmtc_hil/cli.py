@@ -182,6 +182,26 @@ def build_parser() -> argparse.ArgumentParser:
     _add_rerun(p)
     p.set_defaults(module="run")
 
+    p = sub.add_parser("check", help="preflight against the drives before the first run: one PASS/FAIL line per check")
+    p.add_argument("config", metavar="CONFIG", help="the daemon config `run` takes")
+    p.add_argument("--interface", default=None, help="python-can interface (overrides drives.interface)")
+    p.add_argument("--channel", default=None, help="CAN channel (overrides drives.channel)")
+    p.add_argument("--bitrate", type=bounded_int(10_000, 1_000_000), default=None,
+                   help="bit/s (overrides drives.bitrate)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--pulse", action="store_true",
+                   help="direction and scale: a small bounded torque pulse per stage (drive disabled afterwards)")
+    g.add_argument("--push", action="store_true",
+                   help="direction: push each stage by hand in + while the drive stays disabled")
+    p.add_argument("--pulse-fraction", type=bounded_float(0.01, 0.5), default=0.3, metavar="F",
+                   help="pulse amplitude as a fraction of the stage's safety u_max_v (0.01 to 0.5, default 0.3)")
+    p.add_argument("--push-timeout", type=bounded_float(1.0, 600.0), default=20.0, metavar="S",
+                   help="--push: seconds to wait for each push (1 to 600, default 20)")
+    p.add_argument("--no-emulator", action="store_true",
+                   help="do not start the config's emulator section in-process: check what answers on the bus")
+    p.add_argument("--json", action="store_true", help="print one JSON object (ok, counts, checks)")
+    p.set_defaults(module="check")
+
     p = sub.add_parser("demo", help="daemon + emulator in one process on an in-process bus")
     p.add_argument("--duration", type=seconds_arg, default=None, help="seconds of moves")
     p.add_argument("--clear-faults", action="store_true",

@@ -245,7 +245,8 @@ class EmulatedCia402Drive:
         self.limit_max = self._od_int(0x607D, 2, override)
         self.quick_stop_code = self._od_int(0x605A, 0, override)
         pol = co.OD_POLARITY
-        self.polarity = self._od_int(pol.index, pol.subindex, override) if pol.index in self.local.object_dictionary else 0
+        has_polarity = pol.index in self.local.object_dictionary  # a custom EDS may lack 0x607E
+        self.polarity = self._od_int(pol.index, pol.subindex, override) if has_polarity else 0
 
     def _mapping(self, map_index: int, override: tuple[int, int, bytes] | None) -> tuple[tuple[int, int, int], ...]:
         n = self._od_int(map_index, 0, override)
