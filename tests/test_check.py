@@ -329,6 +329,18 @@ def test_a_faulted_drive_is_one_fail_and_is_not_enabled(virtual_channel: str, em
     assert emu.cia402[1].state is co.Cia402State.FAULT  # never reset behind the operator's back
 
 
+def test_an_emulator_section_is_never_started_on_a_real_interface(capsys: pytest.CaptureFixture[str]) -> None:
+    from rmtc_hil.config.drives import Interface
+
+    cfg = _cfg("rmtc-no-such-can0")
+    cfg = dataclasses.replace(cfg, drives=dataclasses.replace(cfg.drives, interface=Interface.SOCKETCAN))
+    report = run_checks(cfg)
+    assert report.header["emulator"] is None
+    assert [(r.check, r.status) for r in report.results] == [(CheckId.BUS, Status.FAIL)]
+    assert report.results[0].line().startswith("FAIL bus          socketcan:rmtc-no-such-can0: cannot open the bus")
+    assert "the config's emulator section is not started on socketcan" in capsys.readouterr().err
+
+
 # ---- --push -----------------------------------------------------------------------------------------
 
 

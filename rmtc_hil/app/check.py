@@ -277,6 +277,7 @@ class _Axis:
     blocked: str | None = None  #: why configure and what needs it are skipped
     faulted: str | None = None  #: why the direction test is skipped
     configured: bool = False
+    touched: bool = False  #: configure() ran (perhaps half-way): the drive has the daemon's settings
     node: canopen.RemoteNode | None = None
 
     @property
@@ -868,6 +869,7 @@ class _Cia402Checker(_Checker):
         if ax.blocked is not None:
             self.skip(CheckId.CONFIGURE, ax, f"skipped: {ax.blocked}")
             return
+        ax.touched = True
         try:
             self.drive(ax).configure()
         except RmtcError as exc:
@@ -985,7 +987,9 @@ class _Cia402Checker(_Checker):
         for ax in self.axes:
             ax.drive.disable()
         for ax in self.axes:
-            if ax.configured and ax.node is not None:
+            if ax.touched and ax.node is not None:
+                with contextlib.suppress(Exception):
+                    self._reattach(ax)
                 with contextlib.suppress(Exception):
                     _sdo_write(ax.node, co.OD_CONSUMER_HEARTBEAT_TIME_1, 0)
                 with contextlib.suppress(Exception):
@@ -1028,9 +1032,12 @@ class _OdriveChecker(_Checker):
 
     def _run(self) -> None:
         d = self.cfg.drives
-        wait_s = min(NODE_WAIT_MAX_S, max(d.heartbeat_timeout_s, 3 * d.heartbeat_period_s) + 0.1)
+        wait_s = min(NODE_WAIT_MAX_S, max(1.0, d.heartbeat_timeout_s, 3 * d.heartbeat_period_s))
         deadline = self.now_ns() + round(wait_s * 1e9)
         drives = [self.drive(ax) for ax in self.axes]
+        for ax in self.axes:  # ask for a heartbeat now (a remote frame) rather than wait for the next one
+            arb, dlc = od.encode_request(ax.node_id, od.CommandId.HEARTBEAT)
+            self.transport.send(arb, b"", is_remote=True, dlc=dlc)
         self.transport.receive_until(deadline, lambda: all(dr.heartbeat is not None for dr in drives))
         for ax in self.axes:
             hb = self.drive(ax).heartbeat
