@@ -341,6 +341,35 @@ def test_an_emulator_section_is_never_started_on_a_real_interface(capsys: pytest
     assert "the config's emulator section is not started on socketcan" in capsys.readouterr().err
 
 
+def test_a_stop_signal_mid_pulse_disables_the_drive(virtual_channel: str, emulator_on: Any,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGINT during the pulse (StopRequested, as the CLI's signal router raises it): the drive that was
+    enabled is disabled, every node is left quiet, and the exception goes on to the CLI."""
+    from rmtc_hil.app import check as check_mod
+    from rmtc_hil.errors import StopRequested
+
+    cfg = _cfg(virtual_channel)
+    emu = emulator_on(cfg)
+    real_cycle = check_mod._Checker.cycle
+    enabled_seen: list[bool] = []
+
+    def cycle(self: Any, commands: dict[str, float], target: Any) -> Any:
+        if commands.get("coarse"):  # inside the pulse, torque on
+            enabled_seen.append(emu.cia402[0].state is co.Cia402State.OPERATION_ENABLED)
+            if len(enabled_seen) == 3:
+                raise StopRequested("SIGINT", 2)
+        return real_cycle(self, commands, target)
+
+    monkeypatch.setattr(check_mod._Checker, "cycle", cycle)
+    with pytest.raises(StopRequested):
+        run_checks(cfg, dataclasses.replace(PULSE, with_emulator=False))
+    assert enabled_seen == [True, True, True]
+    time.sleep(0.05)
+    d = emu.cia402[0]
+    assert d.state is not co.Cia402State.OPERATION_ENABLED and not d.torque_enabled
+    assert d.nmt is co.NmtState.PRE_OPERATIONAL and d.consumer_ms == 0
+
+
 # ---- --push -----------------------------------------------------------------------------------------
 
 

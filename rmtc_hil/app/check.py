@@ -81,7 +81,7 @@ from rmtc_hil.edge.drives.cia402 import DEFAULT_EDS, Cia402Drive
 from rmtc_hil.edge.drives.factory import DriveGroup, build_drive_group
 from rmtc_hil.edge.drives.odrive import ODriveDrive
 from rmtc_hil.edge.transport import CanTransport
-from rmtc_hil.errors import BusError, RmtcError, UsageError
+from rmtc_hil.errors import BusError, DriveError, ProtocolError, UsageError
 
 #: how long a wait for a heartbeat that proves an ODrive axis is there may last at most
 NODE_WAIT_MAX_S = 5.0
@@ -388,9 +388,10 @@ class _Checker:
         return y
 
     def limits(self, ax: _Axis) -> tuple[float, float]:
-        """Where the stage may be: the coarse safety limits / ±R (fine), within 0x607D if configured."""
+        """Where the stage may be: the coarse safety limits / the fine stage's ±R of ``safety.fine``,
+        within the axis's 0x607D software limits if configured."""
         if ax.fine:
-            fine = self.cfg.control.fine
+            fine = self.cfg.safety.fine
             assert fine is not None
             lo, hi = -fine.range_m, fine.range_m
         else:
@@ -464,7 +465,7 @@ class _Checker:
                            f"±{fmt_len(plan.abort_excursion_m)} (nominal {fmt_m(plan.predicted_peak_m)}): check the "
                            "scaling and control.nominal")
                     break
-        except RmtcError as exc:
+        except (DriveError, ProtocolError) as exc:  # a stop signal (StopRequested) or BusError goes on up
             cut = f"could not run the pulse: {exc}"
         finally:
             with contextlib.suppress(Exception):
@@ -582,7 +583,7 @@ def _sdo_read(node: canopen.RemoteNode, entry: co.ObjectEntry) -> int:
     n = max(1, entry.bit_length // 8)
     try:
         return int(co.decode_value(entry.data_type, data[:n]))
-    except RmtcError as exc:
+    except ProtocolError as exc:
         raise _SdoProblem(f"{where} ({entry.name}): {exc}", answered=True) from None
 
 
@@ -725,7 +726,8 @@ class _Cia402Checker(_Checker):
                           for k, v in ident.items())
         hb = ("heartbeat seen" if _last_heartbeat(ax.drive) is not None
               else "no heartbeat seen yet (configure sets 0x1017; see heartbeat)")
-        differs = [k for k in ("vendor_id", "product_code") if want[k] is not None and ident[k] != want[k]]
+        differs = [k for k in ("vendor_id", "product_code")
+                   if want[k] is not None and ident[k] is not None and ident[k] != want[k]]
         expected = {k: v for k, v in want.items() if v is not None}
         eds = self.eds_path.name
         if differs:
@@ -762,7 +764,7 @@ class _Cia402Checker(_Checker):
             try:
                 state = co.state_from_statusword(sw)
                 name = state.name
-            except RmtcError:
+            except ProtocolError:
                 state, name = None, f"no CiA 402 state (statusword 0x{sw:04X})"
             if state in (co.Cia402State.FAULT, co.Cia402State.FAULT_REACTION_ACTIVE):
                 try:
@@ -872,7 +874,7 @@ class _Cia402Checker(_Checker):
         ax.touched = True
         try:
             self.drive(ax).configure()
-        except RmtcError as exc:
+        except (DriveError, ProtocolError) as exc:
             self.add(CheckId.CONFIGURE, Status.FAIL, ax, f"the daemon's start-up failed: {exc}")
             ax.blocked = "configure failed"
             return
@@ -1102,7 +1104,7 @@ class _OdriveChecker(_Checker):
             return
         try:
             self.drive(ax).configure()
-        except RmtcError as exc:
+        except (DriveError, ProtocolError) as exc:
             self.add(CheckId.CONFIGURE, Status.FAIL, ax, f"the daemon's start-up failed: {exc}")
             ax.blocked = "configure failed"
             return
@@ -1128,13 +1130,13 @@ class _OdriveChecker(_Checker):
             if self.transport.receive_until(t0 + round(WATCHDOG_WAIT_S * 1e9), gone):
                 disarmed = d.heartbeat
             waited_s = (self.now_ns() - t0) * 1e-9
-        except RmtcError as exc:
+        except (DriveError, ProtocolError) as exc:
             self.add(CheckId.WATCHDOG, Status.FAIL, ax, f"could not arm the axis for the watchdog test: {exc}")
             return
         finally:
             d.disable()
             if d.state is DriveState.FAULT:
-                with contextlib.suppress(RmtcError):
+                with contextlib.suppress(DriveError, ProtocolError):
                     d.clear_fault(self.cfg.drives.enable_timeout_s)
             d.disable()
         if disarmed is None:
