@@ -475,6 +475,25 @@ def test_cli_bus_that_cannot_open_is_a_fail_line() -> None:
     assert lines[-1].startswith("check: 0 pass, 0 warn, 0 skip, 1 fail")
 
 
+def test_cli_sigint_while_waiting_for_a_push_is_a_clean_stop() -> None:
+    import signal
+
+    proc = subprocess.Popen([sys.executable, "-m", "rmtc_hil", "check", "configs/demo.yaml", "--push",
+                             "--push-timeout", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ENV, cwd=REPO)
+    assert proc.stderr is not None
+    seen = []
+    for line in proc.stderr:  # wait for the prompt
+        seen.append(line)
+        if line.startswith("rmtc-hil check: push coarse by hand"):
+            break
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and out == ""
+    assert err.strip().splitlines() == ["rmtc-hil check: stopped by SIGINT before the control loop started; every "
+                                        "drive disabled"], "".join(seen) + err
+
+
 @pytest.mark.parametrize(("argv", "needle"), [
     (("configs/demo.yaml", "--pulse", "--push"), "not allowed with argument"),
     (("configs/demo.yaml", "--pulse-fraction", "0.9"), "expected a number in [0.01, 0.5]"),
