@@ -145,7 +145,7 @@ def test_demo_config_passes_every_check(virtual_channel: str) -> None:
     assert pdo["TPDO1"] == {"cob_id": 0x182, "transmission_type": 1, "mapping": [0x60410010, 0x60640020]}
     assert pdo["RPDO1"]["mapping"] == [0x60400010, 0x60710010]
     hb = _one(report, CheckId.HEARTBEAT, "coarse").read
-    assert len(hb) == 3 and all(0.02 < x < 0.1 for x in hb), hb
+    assert len(hb) == 3 and 0.03 < sum(hb) / 3 < 0.07 and all(0 < x < 0.16 for x in hb), hb  # every 50 ms
     assert report.summary() == "check: 20 pass, 0 warn, 2 skip, 0 fail: ready for `rmtc-hil run`"
 
 
@@ -392,6 +392,31 @@ def _pusher(emu: Emulator, by_m: dict[str, float]) -> Any:
 
     prompt.prompts = prompts  # type: ignore[attr-defined]
     return prompt
+
+
+def test_a_real_sigint_during_push_stops_the_check_at_its_next_cycle(virtual_channel: str, emulator_on: Any) -> None:
+    """The signal only sets a flag (raising from the handler could land inside a queue's lock); the check
+    raises StopRequested at its next checkpoint, through the exit path, and every node is left quiet."""
+    import signal
+
+    from rmtc_hil.errors import StopRequested
+
+    cfg = _cfg(virtual_channel)
+    emu = emulator_on(cfg)
+
+    def prompt(axis: str, text: str) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+
+    before = signal.getsignal(signal.SIGINT)
+    t0 = time.monotonic()
+    with pytest.raises(StopRequested) as info:
+        run_checks(cfg, CheckOptions(direction=DirectionTest.PUSH, push_timeout_s=60.0, with_emulator=False),
+                   prompt=prompt)
+    assert time.monotonic() - t0 < 15 and info.value.exit_code == 130
+    time.sleep(0.05)
+    assert all(d.nmt is co.NmtState.PRE_OPERATIONAL and d.consumer_ms == 0 and not d.torque_enabled
+               for d in emu.cia402)
+    assert signal.getsignal(signal.SIGINT) is before  # the check's handler is gone again
 
 
 def test_push_by_hand_in_plus_passes(virtual_channel: str, emulator_on: Any) -> None:

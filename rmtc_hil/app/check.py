@@ -29,15 +29,17 @@ The checks, per drive (CiA 402 / ODrive CAN Simple):
                   ODrive (``--pulse`` only: CAN Simple cannot read it): armed at zero torque, the axis
                   must disarm itself (WATCHDOG_TIMER_EXPIRED) within 1 s of the commands stopping.
 ``mid-stroke``    the fine stage starts within half its travel ±R of centre.
-``direction``     ``--pulse``: a bang-bang torque pulse (at most 30 % of the axis's ``u_max_v``, 5 to 50
-                  ms a side, sized on ``control.nominal`` to move about 1 mm, or a tenth of ±R on the fine
-                  stage), only when the stage has four times that of room inside its limits; cut at once
-                  beyond that; the drive is disabled afterwards on every path. The position must move
+``direction``     ``--pulse``: a bang-bang torque pulse (at most ``--pulse-fraction``, default 30 %, of the
+                  axis's ``safety.*.u_max_v``, 5 to 50 ms a side, sized on ``control.nominal`` to move at
+                  most 1 mm, or a tenth of ±R on the fine stage), only when the stage has four times that
+                  of room on both sides inside its limits; cut at once beyond that; the drive is disabled
+                  afterwards on every path (a stop signal included). The position must move
                   the commanded way (+ torque, + position: the loop's sign) by 1/4 to 4 × the nominal
                   model's prediction (the scale). ``--push``: the drive stays disabled and you push each
                   stage by hand in its + direction (the encoder's sign; not the torque's); the wait is
                   bounded by ``--push-timeout``. Without either: SKIP.
-``bus``           python-can's bus state, the error frames and dropped transmissions seen during the check.
+``bus``           python-can's bus state, the error frames (the controller's state and error counters in
+                  them) and the dropped transmissions seen during the check.
 
 With an ``emulator:`` section (``configs/demo.yaml``) on the ``virtual`` bus the emulated drives are
 started in-process first, as ``demo`` does, so ``rmtc-hil check configs/demo.yaml`` works out of the box
@@ -56,6 +58,8 @@ import contextlib
 import dataclasses
 import itertools
 import logging
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -80,8 +84,9 @@ from rmtc_hil.edge.drives.base import Drive, DriveState, Feedback
 from rmtc_hil.edge.drives.cia402 import DEFAULT_EDS, Cia402Drive
 from rmtc_hil.edge.drives.factory import DriveGroup, build_drive_group
 from rmtc_hil.edge.drives.odrive import ODriveDrive
+from rmtc_hil.edge.signals import stop_on_signals
 from rmtc_hil.edge.transport import CanTransport
-from rmtc_hil.errors import BusError, DriveError, ProtocolError, UsageError
+from rmtc_hil.errors import BusError, DriveError, ProtocolError, StopRequested, UsageError
 
 #: how long a wait for a heartbeat that proves an ODrive axis is there may last at most
 NODE_WAIT_MAX_S = 5.0
@@ -209,11 +214,18 @@ def run_checks(cfg: SystemConfig, options: CheckOptions | None = None, *, config
             checker = _Cia402Checker(cfg, group, report, opts, prompt)
         else:
             checker = _OdriveChecker(cfg, group, report, opts, prompt)
+        # a stop signal sets a flag that the check acts on between bus operations (raising StopRequested
+        # from the handler could land inside a queue's lock and hang the exit path)
+        restore: Callable[[], None] = lambda: None  # noqa: E731
+        if threading.current_thread() is threading.main_thread():
+            restore = stop_on_signals(checker.request_stop)
         try:
             checker.run()
         except BusError as exc:  # the bus failed under the check: what was found so far, and this
             report.add(CheckResult(CheckId.BUS, Status.FAIL, bus_subject, f"the bus failed during the check: {exc}"))
             return report
+        finally:
+            restore()
         report.add(bus_result(group.transport, bus_subject, d.bitrate, time.monotonic() - t0))
     finally:
         _close(group, emulator)
@@ -309,6 +321,7 @@ class _Checker:
         self.wait_ns = round(max(cfg.loop.frame_wait_s, CYCLE_WAIT_MIN_S) * 1e9)
         self._next_ns: int | None = None
         self.heard: set[int] = set()  #: node ids heard on the bus that are not in the config
+        self.stop_signal: str | None = None  #: set by a stop signal: the check ends at the next checkpoint
         self.axes = [
             _Axis(i, a, group[a.name], self.cfg.drives.axis_scaling(a), fine=(i == 1 and cfg.dual))
             for i, a in enumerate(cfg.drives.axes)
@@ -335,6 +348,20 @@ class _Checker:
     def now_ns(self) -> int:
         return self.transport.now_ns()
 
+    def request_stop(self, signame: str) -> None:
+        """The signal handler's part: only a flag (see :meth:`checkpoint`)."""
+        if self.stop_signal is None:
+            self.stop_signal = signame
+
+    def stopping(self) -> bool:
+        return self.stop_signal is not None
+
+    def checkpoint(self) -> None:
+        """Between bus operations: a stop signal ends the check here, through every ``finally``."""
+        name = self.stop_signal
+        if name is not None:
+            raise StopRequested(name, int(signal.Signals[name]))
+
     def _heard_node(self, node_id: int) -> Callable[[int, bytes, int], None]:
         def handler(arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
             self.heard.add(node_id)
@@ -355,11 +382,12 @@ class _Checker:
     def cycle(self, commands: dict[str, float], target: _Axis) -> Feedback | None:
         """One cycle as the daemon runs it: begin (CiA 402: heartbeat + SYNC), wait for ``target``'s
         fresh feedback, write every configured drive (``commands`` or zero), supervise, pace."""
+        self.checkpoint()
         now = self.now_ns()
         self.group.begin_cycle(now)
         d = target.drive
         seq0 = d.read().sequence
-        self.transport.receive_until(now + self.wait_ns, lambda: d.read().sequence != seq0)
+        self.transport.receive_until(now + self.wait_ns, lambda: d.read().sequence != seq0 or self.stopping())
         fb = d.read()
         fresh = fb if fb.sequence != seq0 else None
         for ax in self.axes:
@@ -431,6 +459,7 @@ class _Checker:
                           "the sign and size of the motion; --push asks you to move the stage by hand")
 
     def pulse(self, ax: _Axis) -> None:
+        self.checkpoint()
         plan = self.plan(ax)
         if isinstance(plan, str):
             self.skip(CheckId.DIRECTION, ax, f"no pulse: {plan}")
@@ -486,6 +515,7 @@ class _Checker:
         self.add(CheckId.DIRECTION, v.status, ax, v.detail, expected=plan.predicted_peak_m, read=v.peak_m)
 
     def push(self, ax: _Axis) -> None:
+        self.checkpoint()
         lo, hi = self.limits(ax)
         dist = pf.push_distance_m((hi - lo) / 2)
         y0 = self.read_position(ax)
@@ -533,7 +563,8 @@ class _Checker:
             return any(_last_heartbeat(a.drive) != last[a.name] for a in axes)
 
         while self.now_ns() < deadline and any(len(v) < 4 for v in stamps.values()):
-            self.transport.receive_until(deadline, changed)
+            self.transport.receive_until(deadline, lambda: changed() or self.stopping())
+            self.checkpoint()
             for a in axes:
                 t = _last_heartbeat(a.drive)
                 if t is not None and t != last[a.name]:
@@ -642,6 +673,32 @@ class _Cia402Checker(_Checker):
             finally:
                 self._leave()
 
+    def measure_heartbeats(self, axes: list[_Axis], period_s: float) -> dict[str, list[float]]:
+        """CiA 402: the intervals from the frames' own receive stamps (socketcan: the kernel's), taken on
+        the SDO session's bus, so the check's own scheduling does not enter them."""
+        network = self.network
+        if network is None:
+            return super().measure_heartbeats(axes, period_s)
+        window_ns = round(min(10.0, 4.5 * period_s + self.cfg.drives.heartbeat_timeout_s) * 1e9)
+        stamps: dict[str, list[float]] = {a.name: [] for a in axes}
+        callbacks = []
+        for a in axes:
+            def on_heartbeat(can_id: int, data: bytearray, timestamp: float, got: list[float] = stamps[a.name]) -> None:
+                got.append(timestamp)
+
+            cob = co.cob_id(co.FrameKind.HEARTBEAT, a.node_id)
+            network.subscribe(cob, on_heartbeat)
+            callbacks.append((cob, on_heartbeat))
+        try:
+            deadline = self.now_ns() + window_ns
+            self.transport.receive_until(deadline, lambda: all(len(v) >= 4 for v in stamps.values())
+                                         or self.stopping())
+            self.checkpoint()
+        finally:
+            for cob, cb in callbacks:
+                network.unsubscribe(cob, cb)
+        return {k: [b - a for a, b in itertools.pairwise(v[:4])] for k, v in stamps.items()}
+
     def _reattach(self, ax: _Axis) -> None:
         """configure() puts its own RemoteNode in our node's place on the network: ours back."""
         node, network = ax.node, self.network
@@ -692,6 +749,7 @@ class _Cia402Checker(_Checker):
 
     # --- phase 1: reads that change nothing -----------------------------------------------------------
     def _node(self, ax: _Axis) -> None:
+        self.checkpoint()
         node = ax.node
         assert node is not None
         try:
@@ -752,6 +810,7 @@ class _Cia402Checker(_Checker):
                  expected=expected, read=ident)
 
     def _read_only(self, ax: _Axis) -> None:
+        self.checkpoint()
         node = ax.node
         assert node is not None
         if ax.blocked is not None:
@@ -863,11 +922,13 @@ class _Cia402Checker(_Checker):
                     time.sleep(0.005)
             time.sleep(0.0005)
         deadline = self.now_ns() + round(SCAN_WAIT_S * 1e9)
-        self.transport.receive_until(deadline, lambda: False)
+        self.transport.receive_until(deadline, self.stopping)
+        self.checkpoint()
         return {n for n in network.scanner.nodes if n != self.master.node_id}
 
     # --- phase 2: the daemon's start-up ----------------------------------------------------------------
     def _configure(self, ax: _Axis) -> None:
+        self.checkpoint()
         if ax.blocked is not None:
             self.skip(CheckId.CONFIGURE, ax, f"skipped: {ax.blocked}")
             return
@@ -892,6 +953,7 @@ class _Cia402Checker(_Checker):
         return [_sdo_read(node, co.pdo_mapping_entry(count, i)) for i in range(1, min(n, 8) + 1)]
 
     def _pdo_mapping(self, ax: _Axis) -> None:
+        self.checkpoint()
         node = ax.node
         assert node is not None
         d = self.drive(ax)
@@ -964,6 +1026,7 @@ class _Cia402Checker(_Checker):
         self.heartbeat_results(ok_axes, d.heartbeat_period_s)
 
     def _watchdog(self, ax: _Axis) -> None:
+        self.checkpoint()
         assert ax.node is not None
         d = self.cfg.drives
         want = co.encode_consumer_heartbeat(self.master.node_id, _ms(d.master_heartbeat_timeout_s))
@@ -1040,7 +1103,9 @@ class _OdriveChecker(_Checker):
         for ax in self.axes:  # ask for a heartbeat now (a remote frame) rather than wait for the next one
             arb, dlc = od.encode_request(ax.node_id, od.CommandId.HEARTBEAT)
             self.transport.send(arb, b"", is_remote=True, dlc=dlc)
-        self.transport.receive_until(deadline, lambda: all(dr.heartbeat is not None for dr in drives))
+        self.transport.receive_until(deadline, lambda: all(dr.heartbeat is not None for dr in drives)
+                                     or self.stopping())
+        self.checkpoint()
         for ax in self.axes:
             hb = self.drive(ax).heartbeat
             if hb is None:
@@ -1099,6 +1164,7 @@ class _OdriveChecker(_Checker):
         return None, f"no Get_Encoder_Estimates within {self.wait_ns * 5 / 1e6:.0f} ms of a request"
 
     def _configure(self, ax: _Axis) -> None:
+        self.checkpoint()
         if ax.blocked is not None:
             self.skip(CheckId.CONFIGURE, ax, f"skipped: {ax.blocked}")
             return
@@ -1112,6 +1178,7 @@ class _OdriveChecker(_Checker):
         self.add(CheckId.CONFIGURE, Status.PASS, ax, "TORQUE_CONTROL / PASSTHROUGH set, a clean heartbeat followed")
 
     def _watchdog(self, ax: _Axis) -> None:
+        self.checkpoint()
         d = self.drive(ax)
         disarmed: od.Heartbeat | None = None
         waited_s = 0.0
@@ -1127,7 +1194,8 @@ class _OdriveChecker(_Checker):
                 return (d.heartbeat_seq != seq0 and hb is not None
                         and (hb.axis_state is not od.AxisState.CLOSED_LOOP_CONTROL or bool(hb.axis_error)))
 
-            if self.transport.receive_until(t0 + round(WATCHDOG_WAIT_S * 1e9), gone):
+            if self.transport.receive_until(t0 + round(WATCHDOG_WAIT_S * 1e9), lambda: gone() or self.stopping()):
+                self.checkpoint()
                 disarmed = d.heartbeat
             waited_s = (self.now_ns() - t0) * 1e-9
         except (DriveError, ProtocolError) as exc:
