@@ -299,6 +299,7 @@ def test_odrive_wrong_node_id_and_no_watchdog(virtual_channel: str) -> None:
     report = run_checks(cfg, PULSE)
     fails = _fails(report)
     assert [(r.check, r.axis) for r in fails] == [(CheckId.NODE, "fine"), (CheckId.WATCHDOG, "coarse")]
+    assert [r.axis for r in report.ordered() if r.check is CheckId.HEARTBEAT] == ["coarse", "fine"]  # config order
     assert "node 1 answers but is not in the config: set drives.axes[1].node_id (fine)" in fails[0].detail
     assert "set axis.config.enable_watchdog = True" in fails[1].detail
     assert _one(report, CheckId.DIRECTION, "coarse").status is Status.PASS
@@ -592,15 +593,15 @@ def test_judge_heartbeat_mid_stroke_and_push() -> None:
 
 
 def test_report_order_exit_code_and_json() -> None:
-    r = Report(header={"command": "check"})
+    r = Report(header={"command": "check"}, axes=("coarse", "fine"))
     r.add(CheckResult(CheckId.DIRECTION, Status.SKIP, "coarse (node 1)", "not tested", "coarse", 1))
     r.add(CheckResult(CheckId.NODE, Status.PASS, "fine (node 2)", "ok", "fine", 2))
     r.add(CheckResult(CheckId.NODE, Status.PASS, "coarse (node 1)", "ok", "coarse", 1))
     r.add(CheckResult(CheckId.BUS, Status.PASS, "virtual:x", "ok"))
     assert r.ok and r.exit_code == 0
     assert [x.line() for x in r.ordered()] == [
-        "PASS bus          virtual:x: ok", "PASS node         fine (node 2): ok",
-        "PASS node         coarse (node 1): ok", "SKIP direction    coarse (node 1): not tested"]
+        "PASS bus          virtual:x: ok", "PASS node         coarse (node 1): ok",
+        "PASS node         fine (node 2): ok", "SKIP direction    coarse (node 1): not tested"]
     r.add(CheckResult(CheckId.RATED_TORQUE, Status.FAIL, "coarse (node 1)", "0x6076 reads 350", "coarse", 1,
                       637, 350))
     assert not r.ok and r.exit_code == 1

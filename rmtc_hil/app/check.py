@@ -188,7 +188,7 @@ def run_checks(cfg: SystemConfig, options: CheckOptions | None = None, *, config
         "bitrate": d.bitrate,
         "emulator": "in-process" if use_emulator else None,
         "direction_test": opts.direction.value,
-    })
+    }, axes=tuple(a.name for a in d.axes))
     bus_subject = f"{d.interface.value}:{d.channel}"
     info(f"rmtc-hil check: {d.protocol.value} on {bus_subject}, {len(d.axes)} axes"
          + (" (the config's emulator, in-process)" if use_emulator else ""))

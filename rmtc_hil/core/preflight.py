@@ -91,13 +91,17 @@ class Report:
 
     header: dict[str, Any] = field(default_factory=dict)
     results: list[CheckResult] = field(default_factory=list)
+    axes: tuple[str, ...] = ()  #: the config's axis order (within a check, lines follow it)
 
     def add(self, result: CheckResult) -> CheckResult:
         self.results.append(result)
         return result
 
     def ordered(self) -> list[CheckResult]:
-        return sorted(self.results, key=lambda r: _ORDER[r.check])  # stable: axes stay in config order
+        def rank(r: CheckResult) -> tuple[int, int]:
+            return _ORDER[r.check], self.axes.index(r.axis) if r.axis in self.axes else -1
+
+        return sorted(self.results, key=rank)  # stable: otherwise in the order found
 
     @property
     def failed(self) -> list[CheckResult]:
