@@ -514,7 +514,12 @@ def test_cli_sigint_while_waiting_for_a_push_is_a_clean_stop() -> None:
         if line.startswith("rmtc-hil check: push coarse by hand"):
             break
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
+    try:
+        out, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # never leave a hung check behind
+        proc.communicate()
+        raise
     assert proc.returncode == 130 and out == ""
     assert err.strip().splitlines() == ["rmtc-hil check: stopped by SIGINT before the control loop started; every "
                                         "drive disabled"], "".join(seen) + err
