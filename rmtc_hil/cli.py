@@ -201,6 +201,8 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
               "rmtc-hil bench --seconds 10 --sink rerun"),
     "configs": ("rmtc-hil configs list",
                 "rmtc-hil configs show paper/case3"),
+    "check": ("rmtc-hil check demo",
+              "rmtc-hil check rig/cia402-can0 --pulse --json"),
 }
 
 TOP_EPILOG = """\
@@ -318,6 +320,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clear a fault a drive is in at start-up (logged); without it such a drive is an error")
     _add_rerun(p)
     p.set_defaults(module="run")
+
+    p = sub.add_parser("check", help="preflight against the drives before the first run: one PASS/FAIL line per check")
+    p.add_argument("config", type=config_arg, metavar="CONFIG",
+                   help="the daemon config `run` takes (a file or a packaged name)")
+    _add_bus(p)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--pulse", action="store_true",
+                   help="direction and scale: a small bounded torque pulse per stage (drive disabled afterwards)")
+    g.add_argument("--push", action="store_true",
+                   help="direction: push each stage by hand in + while the drive stays disabled")
+    p.add_argument("--pulse-fraction", type=bounded_float(0.01, 0.5), default=0.3, metavar="F",
+                   help="pulse amplitude as a fraction of the stage's safety u_max_v (0.01 to 0.5, default 0.3)")
+    p.add_argument("--push-timeout", type=bounded_float(1.0, 600.0), default=20.0, metavar="S",
+                   help="--push: seconds to wait for each push (1 to 600, default 20)")
+    p.add_argument("--no-emulator", action="store_true",
+                   help="do not start the config's emulator section in-process: check what answers on the bus")
+    p.add_argument("--json", action="store_true", help="print one JSON object (ok, counts, checks)")
+    p.set_defaults(module="check")
 
     p = sub.add_parser("demo", help="daemon + emulator in one process on an in-process bus")
     p.add_argument("--duration", type=seconds_arg, default=None,

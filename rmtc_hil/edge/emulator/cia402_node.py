@@ -12,7 +12,8 @@ What it does, as a real drive would (CiA 301 v4.2, CiA 402-2):
   0x6061 mode display, 0x6077 torque actual, 0x1001 error register, 0x6040 last controlword) are
   answered from the drive state. Writes act: 0x6040 controlword (the state machine), 0x6060 mode,
   0x6071 target torque, 0x6072 max torque, 0x6076 rated torque, 0x605A quick stop option,
-  0x607D software position limits, 0x1016 consumer / 0x1017 producer heartbeat time, 0x1400/0x1600
+  0x607D software position limits, 0x607E polarity (bit 7: 0x6064 and TPDO1 position × −1, bit 6:
+  0x606C × −1; torque is not affected), 0x1016 consumer / 0x1017 producer heartbeat time, 0x1400/0x1600
   and 0x1800/0x1A00 (RPDO1/TPDO1 COB-ID incl. bit 31 "not valid", transmission type, mapping).
 - **Modes** (0x6060): 10 (CST) is the only mode with motion. The other modes advertised in 0x6502
   (8 CSP, 9 CSV) and 0 (no mode) are accepted and displayed in 0x6061 but apply no torque; any
@@ -64,7 +65,7 @@ _MOTION_MODES = (int(co.ModeOfOperation.CYCLIC_SYNC_TORQUE),)
 _Obj = co.Obj
 #: objects written over SDO that change the application's settings / the heartbeat set-up
 _APP_CONFIG_OBJECTS = (_Obj.MAX_TORQUE, _Obj.MOTOR_RATED_TORQUE, _Obj.SOFTWARE_POSITION_LIMIT,
-                       _Obj.QUICK_STOP_OPTION_CODE)
+                       _Obj.QUICK_STOP_OPTION_CODE, _Obj.POLARITY)
 _HEARTBEAT_OBJECTS = (_Obj.CONSUMER_HEARTBEAT_TIME, _Obj.PRODUCER_HEARTBEAT_TIME)
 _PDO_OBJECTS = (_Obj.RPDO1_COMM, _Obj.RPDO1_MAPPING, _Obj.TPDO1_COMM, _Obj.TPDO1_MAPPING)
 #: live values the drive reports: an SDO write to them is refused (read only)
@@ -266,6 +267,9 @@ class EmulatedCia402Drive(EmulatedNode):
         self.limit_min = self._entry_int(co.OD_SOFTWARE_POSITION_LIMIT_MIN, override)
         self.limit_max = self._entry_int(co.OD_SOFTWARE_POSITION_LIMIT_MAX, override)
         self.quick_stop_code = self._entry_int(co.OD_QUICK_STOP_OPTION_CODE, override)
+        pol = co.OD_POLARITY
+        has_polarity = pol.index in self.local.object_dictionary  # a custom EDS may lack 0x607E
+        self.polarity = self._entry_int(pol, override) if has_polarity else 0
 
     def _mapping(self, map_index: int, override: tuple[int, int, bytes] | None) -> tuple[tuple[int, int, int], ...]:
         n = self._od_int(map_index, co.PDO_MAPPING_COUNT, override)
@@ -305,11 +309,15 @@ class EmulatedCia402Drive(EmulatedNode):
 
     @property
     def position_counts(self) -> int:
-        return self.scaling.counts_from_position_m(self.host.bank.sample_m[self.index])
+        """0x6064 (and TPDO1): the encoder sample in counts, × −1 with 0x607E bit 7 (position polarity)."""
+        c = self.scaling.counts_from_position_m(self.host.bank.sample_m[self.index])
+        return -c if self.polarity & co.POLARITY_POSITION else c
 
     @property
     def velocity_counts_s(self) -> int:
-        return self.scaling.counts_s_from_velocity_m_s(self.host.bank.plants[self.index].velocity_mps)
+        """0x606C, × −1 with 0x607E bit 6 (velocity polarity)."""
+        c = self.scaling.counts_s_from_velocity_m_s(self.host.bank.plants[self.index].velocity_mps)
+        return -c if self.polarity & co.POLARITY_VELOCITY else c
 
     def _live(self, index: int, sub: int) -> int | None:
         attr = _LIVE_ATTRS.get(index)
