@@ -19,12 +19,13 @@ STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signa
 class _SignalRouter:
     """Process-wide handlers for :data:`STOP_SIGNALS`, installed by the CLI on its first line.
 
-    Phases: *starting* (no loop yet): the first signal raises :class:`StopRequested` in the main
-    thread, which unwinds start-up through every ``finally``/closer (drives disabled, recording
-    closed); *running* (:func:`stop_on_signals` registered callbacks): the first signal calls
-    ``on_first``, every later one ``on_second``; *closing* (after the loop): signals are counted and
-    ignored, so the exit path (disable, summary, recording) is not cut short; a third one there
-    raises anyway (a way out of a hung exit).
+    Phases: *starting* (no loop yet): a signal raises :class:`StopRequested` in the main thread,
+    which unwinds start-up through every ``finally``/closer (drives disabled, recording closed); a
+    second one raises again, an immediate stop that cuts even the unwinding short (the drives' own
+    heartbeat consumer / watchdog then disables them); *running* (:func:`stop_on_signals` registered
+    callbacks): the first signal calls ``on_first``, every later one ``on_second``; *closing* (after
+    the loop): signals are counted and ignored, so the exit path (disable, summary, recording) is
+    not cut short; a third one there raises anyway (a way out of a hung exit).
 
     Python can swallow an exception raised from a signal handler: when the handler runs inside a
     finalizer (a garbage collection during an import, say), the exception is "ignored" and start-up
@@ -38,7 +39,6 @@ class _SignalRouter:
         self.running_count = 0
         self.closing_count = 0
         self.closing = False
-        self.raised = False
         #: the first start-up signal (name, number), until the loop is reached or start-up unwinds
         self.pending: tuple[str, int] | None = None
 
@@ -55,11 +55,11 @@ class _SignalRouter:
             self.closing_count += 1
             if self.closing_count < 3:
                 return
-        if not self.raised or self.closing:
-            self.raised = True
-            if self.pending is None:
-                self.pending = (name, signum)
-            raise StopRequested(name, signum)
+        # starting: every signal raises (a second one cuts a start-up that is stuck, in a lock wait
+        # its first exception left behind, say); closing: the third one does
+        if self.pending is None:
+            self.pending = (name, signum)
+        raise StopRequested(name, signum)
 
 
 _ROUTER = _SignalRouter()
@@ -75,7 +75,6 @@ def install_stop_signals() -> Callable[[], None]:
     was_installed = _ROUTER.installed
     _ROUTER.installed = True
     _ROUTER.closing = False
-    _ROUTER.raised = False
     _ROUTER.pending = None
 
     def restore() -> None:
