@@ -1,5 +1,5 @@
-"""Telemetry: the per-cycle schema, non-blocking sinks (null, memory, Rerun), the default
-Rerun blueprint and a reader for recordings. See docs/telemetry.md."""
+"""Telemetry: the signal table and the per-cycle schema derived from it, non-blocking sinks (null,
+memory, Rerun), the default Rerun blueprint and a reader for recordings. See docs/telemetry.md."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from rmtc_hil.edge.telemetry.channels import (
     EventLevel,
     SinkKind,
     drive_event_path,
-    standard_channels,
 )
 from rmtc_hil.edge.telemetry.layout import EntityLayout, per_cycle_channels, rerun_layout
+from rmtc_hil.edge.telemetry.signals import SIGNALS, CycleRecord, Signal, View, standard_channels
 from rmtc_hil.edge.telemetry.sink import CycleRing, Event, MemorySink, NullSink, TelemetrySink
 
 # Rerun is imported on first use only (0.3 s here, much more in the vcan VM): the daemon's cycle and
@@ -68,7 +68,9 @@ __all__ = [
     "EVENTS_FAULTS",
     "META_PATH",
     "MONOTONIC_TIMELINE",
+    "SIGNALS",
     "Channels",
+    "CycleRecord",
     "CycleRing",
     "EntityLayout",
     "Event",
@@ -77,8 +79,10 @@ __all__ = [
     "NullSink",
     "RerunSink",
     "RrdContents",
+    "Signal",
     "SinkKind",
     "TelemetrySink",
+    "View",
     "default_blueprint",
     "drive_event_path",
     "install_close_on_signal",

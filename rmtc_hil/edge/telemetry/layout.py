@@ -8,8 +8,10 @@ indexes (the cycle and monotonic timelines) once for the whole group instead of 
 which is what keeps a recording near 0.5 kB per cycle. Constant series (the saturation limits, ±R)
 are sampled twice per batch (its first and last cycle), not per cycle.
 
-:func:`rerun_layout` is the one table the sink sends by, the blueprint plots by, the reader maps
-back by (it is stored in the recording, :data:`LAYOUT_PATH`) and docs/telemetry.md lists.
+Which entity a channel belongs to, its legend, unit, colour and width come from the signal table
+(:mod:`rmtc_hil.edge.telemetry.signals`, :func:`~rmtc_hil.edge.telemetry.signals.series_spec`).
+:func:`rerun_layout` is what the sink sends by, the blueprint plots by, and the reader maps back by
+(it is stored in the recording, :data:`LAYOUT_PATH`).
 """
 
 from __future__ import annotations
@@ -17,49 +19,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+from rmtc_hil.edge.telemetry import signals
 from rmtc_hil.edge.telemetry.channels import Channels
 from rmtc_hil.errors import TelemetryError
 
 #: a static text entity holding the layout as JSON (the reader maps series back to channels with it)
 LAYOUT_PATH = "telemetry/layout"
 
-RGBA = tuple[int, int, int, int]
-
-_RED: RGBA = (220, 40, 40, 255)
-_GREY: RGBA = (160, 160, 160, 255)
-_STAGE_COLORS: dict[str, RGBA] = {"endpoint": (0, 200, 255, 255), "coarse": (90, 140, 255, 255),
-                                  "fine": (255, 110, 200, 255)}
-
-
-@dataclass(frozen=True)
-class _Group:
-    leaves: tuple[str, ...]  #: channel leaf names, in series order
-    entity: str  #: the entity's leaf name
-    scale: float  #: recorded value = SI value × scale
-    per_cycle: bool  #: False: constant series, sampled at each batch's first and last cycle
-    names: tuple[str, ...]  #: legend names, one per leaf ("{stage}" is replaced by the prefix)
-    colors: tuple[RGBA | None, ...]  #: None = the stage's colour
-    widths: tuple[float, ...]
-
-
-_EFFORT_COLORS: tuple[RGBA | None, ...] = ((235, 235, 235, 255), (90, 140, 255, 255), (255, 150, 40, 255),
-                                           (80, 200, 120, 255), (180, 110, 255, 255))
-_GROUPS: tuple[_Group, ...] = (
-    _Group(("reference_m", "position_m"), "position_mm", 1e3, True, ("{stage} MTT", "{stage} measured"),
-           (_GREY, None), (1.0, 1.5)),
-    _Group(("error_m",), "error_um", 1e6, True, ("{stage} error",), (None,), (1.5,)),
-    _Group(("velocity_mps",), "velocity_mps", 1.0, True, ("{stage} velocity",), (None,), (1.5,)),
-    _Group(("u_v", "u_feedback_v", "psi_hat_v", "u_ff_v", "u_nmc_v"), "effort_v", 1.0, True,
-           ("u (sent)", "PD", "ψ̂", "u_ff", "NMC"), _EFFORT_COLORS, (2.0, 1.2, 1.2, 1.2, 1.2)),
-    _Group(("u_limit_pos_v", "u_limit_neg_v"), "u_limit_v", 1.0, False, ("+u_max", "−u_max"), (_RED, _RED),
-           (1.0, 1.0)),
-    _Group(("stroke_m",), "stroke_um", 1e6, True, ("stroke",), (None,), (1.5,)),
-    _Group(("stroke_limit_pos_m", "stroke_limit_neg_m"), "stroke_limit_um", 1e6, False, ("+R", "−R"),
-           (_RED, _RED), (1.0, 1.0)),
-    _Group(("lateness_s", "compute_s", "latency_s"), "timing_us", 1e6, True, ("lateness", "compute", "latency"),
-           ((240, 200, 40, 255), (80, 200, 120, 255), (90, 140, 255, 255)), (1.2, 1.2, 1.2)),
-    _Group(("overruns",), "overruns", 1.0, True, ("overruns",), ((240, 200, 40, 255),), (1.2,)),
-)
+RGBA = signals.RGBA
 
 
 @dataclass(frozen=True)
@@ -83,36 +50,38 @@ class EntityLayout:
 def rerun_layout(channels: Channels) -> tuple[EntityLayout, ...]:
     """The entities a recording of ``channels`` holds, in the channels' order of first appearance.
 
-    Channels under one parent whose leaves belong to one group form one entity ``parent/<group>``;
-    any other channel is an entity of its own, as it is, one series."""
+    A channel of the signal table is a series of its entity; one outside it whose leaf is a table
+    signal's joins that signal's entity under its own parent (``emulator/coarse/u_v`` →
+    ``emulator/coarse/effort_v``); any other channel is an entity of its own, as it is, one series.
+    Series within an entity: by the signals' plot order, then the table's."""
+    grouped: dict[str, list[tuple[int, signals.SeriesSpec]]] = {}
+    order: list[tuple[str, int | None]] = []  # (entity, the channel's position when it is its own entity)
+    for j, path in enumerate(channels.paths):
+        spec = signals.series_spec(path)
+        if spec is None:
+            order.append((path, j))
+            continue
+        if spec.entity not in grouped:
+            grouped[spec.entity] = []
+            order.append((spec.entity, None))
+        grouped[spec.entity].append((j, spec))
     out: list[EntityLayout] = []
-    taken: set[str] = set()
-    have = set(channels.paths)
-    for path in channels.paths:
-        if path in taken:
+    for entity, own in order:
+        if own is not None:
+            out.append(EntityLayout(entity, (entity,), (own,), (entity,), 1.0, True, (None,), (1.5,)))
             continue
-        parent, _, leaf = path.rpartition("/")
-        group = next((g for g in _GROUPS if leaf in g.leaves), None)
-        if group is None:
-            out.append(EntityLayout(path, (path,), (channels.index(path),), (path,), 1.0, True, (None,), (1.5,)))
-            taken.add(path)
-            continue
-        members = [i for i, lf in enumerate(group.leaves) if f"{parent}/{lf}" in have]
-        paths = tuple(f"{parent}/{group.leaves[i]}" for i in members)
-        stage = parent.rsplit("/", 1)[-1]
-        color = _STAGE_COLORS.get(stage.split("/", 1)[0])
+        members = sorted(grouped[entity], key=lambda m: m[1].rank)
+        specs = [sp for _, sp in members]
         out.append(EntityLayout(
-            entity=f"{parent}/{group.entity}" if parent else group.entity,
-            channels=paths,
-            indices=tuple(channels.index(p) for p in paths),
-            names=tuple(group.names[i].replace("{stage}", "end point" if stage == "endpoint" else stage)
-                        for i in members),
-            scale=group.scale,
-            per_cycle=group.per_cycle,
-            colors=tuple(group.colors[i] if group.colors[i] is not None else color for i in members),
-            widths=tuple(group.widths[i] for i in members),
+            entity=entity,
+            channels=tuple(channels.paths[j] for j, _ in members),
+            indices=tuple(j for j, _ in members),
+            names=tuple(sp.name for sp in specs),
+            scale=specs[0].scale,
+            per_cycle=specs[0].per_cycle,
+            colors=tuple(sp.color for sp in specs),
+            widths=tuple(sp.width for sp in specs),
         ))
-        taken.update(paths)
     return tuple(out)
 
 

@@ -36,6 +36,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 import rerun as rr
 import rerun.blueprint as rrb
 
+from rmtc_hil.edge.telemetry import signals
 from rmtc_hil.edge.telemetry.channels import (
     DROPPED_PATH,
     EVENTS_BUS,
@@ -133,27 +134,20 @@ def logged_paths(channels: Channels) -> list[str]:
 
 
 def default_blueprint(channels: Channels) -> rrb.Blueprint:
-    """End point in mm beside its error in µm, each stage's effort with its saturation limits, the
-    fine stroke in µm against ±R, loop timing in µs, counters, events and metadata. Views only list
-    entities that the layout has; the fine stage's error (the end point's, by definition) is not
-    drawn twice."""
-    have = set(logged_paths(channels))
-
-    def ts(name: str, contents: list[str], corner: Any = rrb.Corner2D.RightBottom) -> rrb.View | None:
-        present = [c for c in contents if c in have]
-        if not present:
-            return None
-        return rrb.TimeSeriesView(name=name, origin="/", contents=["/" + c for c in present],
-                                  plot_legend=rrb.PlotLegend(corner=corner, visible=True))
-
-    top = [ts("End point (mm): MTT and measured", ["endpoint/position_mm"]),
-           ts("Tracking error (µm)", ["endpoint/error_um", "coarse/error_um"]),
-           ts("Fine stroke (µm) against ±R", ["fine/stroke_um", "fine/stroke_limit_um"], rrb.Corner2D.RightTop)]
-    middle = [ts(f"{s.capitalize()} control effort (V)", [f"{s}/effort_v", f"{s}/u_limit_v"], rrb.Corner2D.RightTop)
-              for s in ("coarse", "fine")]
-    middle.append(ts("Loop timing (µs)", ["loop/timing_us"], rrb.Corner2D.RightTop))
-    bottom: list[rrb.View | None] = [
-        ts("Overruns, dropped samples", ["loop/overruns", DROPPED_PATH], rrb.Corner2D.LeftTop),
+    """The signal table's views (:data:`~rmtc_hil.edge.telemetry.signals.VIEWS`) in three rows: end
+    point in mm beside its error in µm and the fine stroke in µm against ±R; each stage's effort with
+    its saturation limits and the loop timing in µs; counters, then the events and the metadata.
+    Views only list entities that the layout has (a view with none is left out); the fine stage's
+    error (the end point's, by definition) is not drawn twice."""
+    have = logged_paths(channels)
+    rows: list[list[rrb.View]] = [[], [], []]
+    for view in signals.VIEWS:
+        present = signals.view_contents(view, have)
+        if present:
+            rows[view.row].append(rrb.TimeSeriesView(
+                name=view.title, origin="/", contents=["/" + c for c in present],
+                plot_legend=rrb.PlotLegend(corner=getattr(rrb.Corner2D, view.legend), visible=True)))
+    rows[2] += [
         rrb.TextLogView(name="Events", origin="/events", columns=rrb.TextLogColumns(
             timeline_columns=[rrb.components.TimelineColumn(timeline=CYCLE_TIMELINE, visible=True),
                               rrb.components.TimelineColumn(timeline=MONOTONIC_TIMELINE, visible=False)],
@@ -162,9 +156,8 @@ def default_blueprint(channels: Channels) -> rrb.Blueprint:
                               rrb.components.TextLogColumn("entitypath", visible=False)])),
         rrb.TextDocumentView(name="Run metadata", origin="/" + META_PATH),
     ]
-    rows = [rrb.Horizontal(*[v for v in row if v is not None]) for row in (top, middle, bottom)]
     return rrb.Blueprint(
-        rrb.Vertical(*rows, row_shares=[1.0, 1.0, 0.9]),
+        rrb.Vertical(*[rrb.Horizontal(*row) for row in rows], row_shares=[1.0, 1.0, 0.9]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline=MONOTONIC_TIMELINE, state="collapsed"),
