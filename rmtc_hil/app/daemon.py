@@ -17,7 +17,8 @@ Cycle k (t = k·T on the loop's grid) reads as read → supervise → control �
                  and the script feed the move queue
     _control     the reference at t (and at t + L, t − age for a delay-aware law), the law, then the
                  supervisor's clamp (|u|, du/dt, fine ±R); the law's observers get what was clamped
-    _write       drive_i.write(u_i), telemetry (a non-blocking copy), the status snapshot
+    _write       drive_i.write(u_i), telemetry (the signal table's channels through a generated
+                 writer, a non-blocking copy), the status snapshot
 
 The law is a :class:`StageLaw`: the single stage is wrapped (:class:`SingleStageLaw`) so that the
 cycle never asks which law it has.
@@ -50,10 +51,12 @@ from rmtc_hil.edge.telemetry import (
     EVENTS_BUS,
     EVENTS_FAULTS,
     Channels,
+    CycleRecord,
     EventLevel,
     TelemetrySink,
     drive_event_path,
 )
+from rmtc_hil.edge.telemetry.signals import compile_row_writer, write_constants
 from rmtc_hil.errors import MoveRejected, RmtcError, SafetyTrip
 
 NS = 1_000_000_000
@@ -226,17 +229,15 @@ class Daemon:
         self.max_following_error_m = 0.0
         self._shut = False
         self.on_stop: Callable[[str], None] | None = None
-        # telemetry row, preallocated; indices resolved once
+        # telemetry: the row is preallocated; each cycle _log refills one record and a writer
+        # generated once from the signal table (telemetry/signals.py) stores every channel from it
         self.channels: Channels = sink.channels
         self.row = np.zeros(len(self.channels), dtype=np.float64)
-        ix = self.channels.index
-        self._column: dict[str, int] = {p: ix(p) for p in self.channels.paths}
-        for i, stage in enumerate(("coarse", "fine")[: self.n_axes]):
-            self.row[self._column[f"{stage}/u_limit_pos_v"]] = u_limits_v[i]
-            self.row[self._column[f"{stage}/u_limit_neg_v"]] = -u_limits_v[i]
-        if self.dual and fine_range_m is not None:
-            self.row[self._column["fine/stroke_limit_pos_m"]] = fine_range_m
-            self.row[self._column["fine/stroke_limit_neg_m"]] = -fine_range_m
+        self._row_view = self.row.data  # a memoryview: stores through it cost less than numpy's __setitem__
+        self.record = CycleRecord(u1_max_v=u_limits_v[0], u2_max_v=u_limits_v[1] if self.n_axes > 1 else None,
+                                  fine_range_m=fine_range_m if self.dual else None)
+        write_constants(self.row, self.channels, self.record)  # the limits: once
+        self._write_row = compile_row_writer(self.channels)
         # drive state changes become events on events/drive/<name> (checked once per cycle)
         self._drive_paths = [drive_event_path(d.name) for d in self.drives]
         self._drive_states: list[DriveState | None] = [None] * self.n_axes
@@ -452,42 +453,24 @@ class Daemon:
 
     def _log(self, k: int, now_ns: int, y1: float, y2: float, coarse: ControlOutput | None,
              fine: ControlOutput | None) -> None:
-        """This cycle's telemetry row (a copy into the sink's ring), then the supervisor's and drives' events."""
-        r, i = self.row, self._column
-        ref_y = self.ref.y_obs  # the reference at the measurement's sample instant (= y_d(t) without age)
-        r[i["coarse/position_m"]] = y1
-        r[i["coarse/reference_m"]] = ref_y
-        r[i["coarse/error_m"]] = ref_y - y1
-        r[i["coarse/u_v"]] = self.u[0]
-        if coarse is not None:
-            r[i["coarse/velocity_mps"]] = coarse.velocity_mps
-            r[i["coarse/u_feedback_v"]] = coarse.u_feedback_v
-            r[i["coarse/psi_hat_v"]] = coarse.psi_hat_v
-            r[i["coarse/u_ff_v"]] = coarse.u_ff_v
-            r[i["coarse/u_nmc_v"]] = coarse.u_nmc_v
-        y_end = y1 + y2
-        if self.dual:
-            r[i["fine/position_m"]] = y2
-            r[i["fine/reference_m"]] = ref_y - y1
-            r[i["fine/error_m"]] = ref_y - y_end
-            r[i["fine/u_v"]] = self.u[1]
-            r[i["fine/stroke_m"]] = y2
-            if fine is not None:
-                r[i["fine/velocity_mps"]] = fine.velocity_mps
-                r[i["fine/u_feedback_v"]] = fine.u_feedback_v
-                r[i["fine/psi_hat_v"]] = fine.psi_hat_v
-                r[i["fine/u_ff_v"]] = fine.u_ff_v
-                r[i["fine/u_nmc_v"]] = fine.u_nmc_v
-        r[i["endpoint/position_m"]] = y_end
-        r[i["endpoint/reference_m"]] = ref_y
-        r[i["endpoint/error_m"]] = ref_y - y_end
+        """This cycle's record (what every signal of the table is read from), the telemetry row (a
+        copy into the sink's ring), then the supervisor's and drives' events."""
+        c = self.record
+        c.y1_m = y1
+        c.y2_m = y2
+        c.y_m = y1 + y2
+        c.ref_m = self.ref.y_obs  # the reference at the measurement's sample instant (= y_d(t) without age)
+        c.u1_v = self.u[0]
+        c.u2_v = self.u[1] if self.dual else 0.0
+        c.coarse = coarse  # None while the law is not stepped: its signals keep their last values
+        c.fine = fine
         st = self.stats
-        r[i["loop/lateness_s"]] = st.current_late_ns * 1e-9  # this cycle's wake-up
-        r[i["loop/overruns"]] = st.current_overruns
-        r[i["loop/compute_s"]] = st.last_compute_ns * 1e-9  # the previous cycle's (this one is not over)
-        if st.latencies:
-            r[i["loop/latency_s"]] = st.latency_ns[(st.latencies - 1) % st.capacity] * 1e-9
-        self.sink.log_cycle(k, now_ns, r)
+        c.lateness_s = st.current_late_ns * 1e-9  # this cycle's wake-up
+        c.overruns = st.current_overruns
+        c.compute_s = st.last_compute_ns * 1e-9  # the previous cycle's (this one is not over)
+        c.latency_s = st.latency_ns[(st.latencies - 1) % st.capacity] * 1e-9 if st.latencies else None
+        self._write_row(self._row_view, c)
+        self.sink.log_cycle(k, now_ns, self.row)
         events = self.supervisor.events
         while events:
             ev = events.popleft()
