@@ -211,53 +211,35 @@ def print_stats(cfg: SimConfig, stats: SeedStats) -> None:
 def telemetry_table(result: SimResult) -> tuple[Any, FloatArray, FloatArray, dict[str, Any]]:
     """(channels, t [s], table (n, channels), metadata) of a run in the standard telemetry layout.
 
-    Positions are the simulator's TRUE positions; ``fine/velocity_mps`` and the ``loop/*`` timing
-    channels do not exist offline and are NaN."""
+    The run's series fill one record of whole-run arrays and the signal table's (offline)
+    expressions give every channel (telemetry/signals.py). Positions are the simulator's TRUE
+    positions; ``fine/velocity_mps`` and the ``loop/*`` timing channels do not exist offline and are NaN."""
     from rmtc_hil.app.plots import u_limits
-    from rmtc_hil.edge.telemetry import standard_channels
+    from rmtc_hil.edge.telemetry import CycleRecord, standard_channels
+    from rmtc_hil.edge.telemetry.signals import law_values, offline_table
 
     s = result.series
     sc = result.scenario
     dual = isinstance(sc, DualStageScenario)
     ch = standard_channels(dual)
     n = len(s["t"])
-    table = np.full((n, len(ch.paths)), np.nan)
     lim = u_limits(result)
-
-    def put(path: str, values: Any) -> None:
-        table[:, ch.index(path)] = values
-
     zero = np.zeros(n)
-    y1 = s["y1"] if dual else s["y"]
-    put("coarse/position_m", y1)
-    put("coarse/reference_m", s["y_d"])
-    put("coarse/error_m", s["y_d"] - y1)
-    put("coarse/velocity_mps", s["velocity_est"])
-    put("coarse/u_v", s["u"])
-    put("coarse/u_feedback_v", s["u_feedback"])
-    put("coarse/psi_hat_v", s["psi_hat"])
-    put("coarse/u_ff_v", s["u_ff"])
-    put("coarse/u_nmc_v", s.get("u_nmc", zero))
-    put("coarse/u_limit_pos_v", np.full(n, lim[0]))
-    put("coarse/u_limit_neg_v", np.full(n, -lim[0]))
+    rec = CycleRecord(
+        y1_m=s["y1"] if dual else s["y"], y_m=s["y"], ref_m=s["y_d"], u1_v=s["u"], u1_max_v=lim[0],
+        coarse=law_values(velocity_mps=s["velocity_est"], u_feedback_v=s["u_feedback"], psi_hat_v=s["psi_hat"],
+                          u_ff_v=s["u_ff"], u_nmc_v=s.get("u_nmc", zero)),
+    )
     if dual:
         assert isinstance(sc, DualStageScenario)
-        put("fine/position_m", s["y2"])
-        put("fine/reference_m", s["y2"] + s["e_star"])
-        put("fine/error_m", s["e_star"])
-        put("fine/u_v", s["u2"])
-        put("fine/u_feedback_v", s["u2_feedback"])
-        put("fine/psi_hat_v", s["psi_hat2"])
-        put("fine/u_ff_v", zero)
-        put("fine/u_nmc_v", s["u2_nmc"])
-        put("fine/u_limit_pos_v", np.full(n, lim[1]))
-        put("fine/u_limit_neg_v", np.full(n, -lim[1]))
-        put("fine/stroke_m", s["y2"])
-        put("fine/stroke_limit_pos_m", np.full(n, sc.fine_range_m))
-        put("fine/stroke_limit_neg_m", np.full(n, -sc.fine_range_m))
-    put("endpoint/position_m", s["y"])
-    put("endpoint/reference_m", s["y_d"])
-    put("endpoint/error_m", s["e"])
+        rec.y2_m = s["y2"]
+        rec.u2_v = s["u2"]
+        rec.u2_max_v = lim[1]
+        rec.fine_range_m = sc.fine_range_m
+        # no velocity estimate of the fine stage is recorded; e* is the fine law's (clipped) error
+        rec.fine = law_values(u_feedback_v=s["u2_feedback"], psi_hat_v=s["psi_hat2"], u_ff_v=zero,
+                              u_nmc_v=s["u2_nmc"], error_m=s["e_star"])
+    table = offline_table(ch, rec, n)
     meta: dict[str, Any] = {
         "source": "rmtc-hil simulate (offline; positions are the true simulated positions)",
         "seed": result.seed,
