@@ -36,7 +36,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 import rerun as rr
 import rerun.blueprint as rrb
 
-from rmtc_hil.edge.telemetry import signals
+from rmtc_hil.edge.telemetry import signals as signal_table
 from rmtc_hil.edge.telemetry.channels import (
     DROPPED_PATH,
     EVENTS_BUS,
@@ -141,8 +141,8 @@ def default_blueprint(channels: Channels) -> rrb.Blueprint:
     error (the end point's, by definition) is not drawn twice."""
     have = logged_paths(channels)
     rows: list[list[rrb.View]] = [[], [], []]
-    for view in signals.VIEWS:
-        present = signals.view_contents(view, have)
+    for view in signal_table.VIEWS:
+        present = signal_table.view_contents(view, have)
         if present:
             rows[view.row].append(rrb.TimeSeriesView(
                 name=view.title, origin="/", contents=["/" + c for c in present],
