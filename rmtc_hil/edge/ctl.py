@@ -73,6 +73,8 @@ _URGENT_MAX = 64
 
 
 class CtlCommand(enum.Enum):
+    """The commands of the control protocol; the value is the request's ``cmd`` string."""
+
     STATUS = "status"
     MOVE = "move"
     STOP = "stop"
@@ -101,10 +103,12 @@ class CtlRequest:
         self._state = _QUEUED
 
     def ok(self, **fields: Any) -> None:
+        """Answer success with ``fields`` in the reply and wake the waiting server thread. Never blocks."""
         self.reply = {"ok": True, "cmd": self.cmd.value, **fields}
         self._event.set()
 
     def fail(self, error: str, **fields: Any) -> None:
+        """Answer failure with the one-line ``error`` (and ``fields``) and wake the server thread. Never blocks."""
         self.reply = {"ok": False, "cmd": self.cmd.value, "error": error, **fields}
         self._event.set()
 
@@ -122,6 +126,7 @@ class CtlRequest:
 
     @property
     def expired(self) -> bool:
+        """True once the wall clock (``time.time()``) is past the client's ``deadline_unix_s``; never without one."""
         return self.deadline_unix_s is not None and time.time() > self.deadline_unix_s
 
     def _withdraw(self) -> bool:

@@ -52,7 +52,9 @@ NS_PER_S = 1_000_000_000
 class Clock(Protocol):
     """Monotonic time in integer nanoseconds and a way to wait for an absolute deadline."""
 
-    def now_ns(self) -> int: ...
+    def now_ns(self) -> int:
+        """The current monotonic time [ns]."""
+        ...
 
     def sleep_until(self, deadline_ns: int) -> int:
         """Return at or after ``deadline_ns`` (immediately if it has passed); returns ``now_ns()``."""
@@ -95,9 +97,13 @@ class MonotonicClock:
                 self.pacing = Pacing.SPIN
 
     def now_ns(self) -> int:
+        """``time.monotonic_ns()``."""
         return self._now()
 
     def sleep_until(self, deadline_ns: int) -> int:
+        """Block until ``deadline_ns`` as the pacing says (SPIN: sleep to ``spin_margin_ns`` before it, then
+        busy-wait; SLEEP: ``time.sleep``, may wake late; ABSNS: absolute ``clock_nanosleep``, EINTR
+        retried); returns the wake-up time [ns]."""
         now = self._now
         pacing = self.pacing
         if pacing is Pacing.SPIN:
@@ -134,15 +140,19 @@ class SimClock:
         self._jitter = jitter
 
     def now_ns(self) -> int:
+        """The simulated time [ns]."""
         return self.t_ns
 
     def advance(self, dt_ns: int) -> None:
+        """Move simulated time on by ``dt_ns`` nanoseconds."""
         self.t_ns += int(dt_ns)
 
     def stall_at(self, sleep_index: int, extra_ns: int) -> None:
+        """Make the ``sleep_index``-th (0-based) :meth:`sleep_until` wake ``extra_ns`` late; stalls add up."""
         self._stalls[sleep_index] = self._stalls.get(sleep_index, 0) + int(extra_ns)
 
     def sleep_until(self, deadline_ns: int) -> int:
+        """Jump to ``deadline_ns`` (if ahead) plus any stall and jitter; returns the new time. Never blocks."""
         if deadline_ns > self.t_ns:
             self.t_ns = deadline_ns
         if self._stalls:
@@ -200,9 +210,12 @@ class Pacer:
         self.overruns = 0  #: total skipped deadlines
 
     def deadline_ns(self, k: int) -> int:
+        """The absolute deadline of cycle ``k``: ``t0_ns + k·period_ns`` [ns]."""
         return self.t0_ns + k * self.period_ns
 
     def wait(self) -> int:
+        """Sleep until the next cycle's deadline and return the index of the cycle due now, skipping (and
+        counting in :attr:`overruns`) every deadline slept through. Blocks as the clock's ``sleep_until`` does."""
         k = self.k
         deadline = self.t0_ns + k * self.period_ns
         now = self.clock.sleep_until(deadline)
@@ -274,6 +287,8 @@ class LoopStats:
         self.peer_ns[self.cycles % self.capacity] += peer_ns
 
     def record(self, late_ns: int, compute_ns: int, skipped: int) -> None:
+        """Record one finished cycle: wake-up lateness and body duration [ns], deadlines skipped before it.
+        Called by the loop after the body; loop thread only."""
         i = self.cycles % self.capacity
         self.late_ns[i] = late_ns
         self.compute_ns[i] = compute_ns
@@ -294,6 +309,7 @@ class LoopStats:
         self.latencies += 1
 
     def snapshot(self) -> StatsSnapshot:
+        """The counters and last/max lateness and compute time [s], without touching the rings."""
         return StatsSnapshot(
             self.cycles, self.overruns, self.overrun_episodes, self.last_late_ns * 1e-9,
             self.last_compute_ns * 1e-9, self.max_late_ns * 1e-9, self.max_compute_ns * 1e-9,
@@ -328,6 +344,8 @@ class LoopStats:
 
 
 class LoopEvent(NamedTuple):
+    """One event of the loop kept in :attr:`FixedRateLoop.events` (for now only overruns) at cycle ``k``."""
+
     k: int
     kind: str  #: "overrun"
     value: int  #: overrun: deadlines skipped
@@ -335,6 +353,8 @@ class LoopEvent(NamedTuple):
 
 @dataclass(frozen=True)
 class LoopResult:
+    """What :meth:`FixedRateLoop.run` returns: cycles run, deadlines skipped, the last index, why it stopped."""
+
     cycles: int
     overruns: int
     last_k: int
@@ -387,6 +407,7 @@ class FixedRateLoop:
 
     @property
     def stopping(self) -> bool:
+        """True once :meth:`stop` has been called (the loop returns after the current cycle)."""
         return self._stop
 
     def run(self, max_cycles: int | None = None, start_ns: int | None = None) -> LoopResult:

@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class RtReport:
+    """What :func:`configure_realtime` obtained (each field: what was actually set) and its warnings."""
+
     requested: bool
     sched_fifo_priority: int | None = None  #: the priority obtained, None = not SCHED_FIFO
     cpus: tuple[int, ...] | None = None  #: the affinity set obtained, None = unchanged
@@ -37,6 +39,7 @@ class RtReport:
     warnings: tuple[str, ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict[str, object]:
+        """The report as a JSON-ready dict (tuples as lists)."""
         return {
             "requested": self.requested,
             "sched_fifo_priority": self.sched_fifo_priority,

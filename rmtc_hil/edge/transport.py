@@ -78,11 +78,15 @@ class FakeClock:
         return t
 
     def advance(self, dt_ns: int) -> None:
+        """Move the clock forward by ``dt_ns`` nanoseconds."""
         self.t_ns += dt_ns
 
 
 @dataclass
 class TransportStats:
+    """Counters of one transport since it was built: frames received and sent, TX drops, unknown ids,
+    handler decode errors, error frames, remote frames."""
+
     frames_rx: int = 0
     frames_tx: int = 0
     unknown_ids: int = 0
@@ -92,10 +96,13 @@ class TransportStats:
     remote_rx: int = 0
 
     def as_dict(self) -> dict[str, int]:
+        """The counters as a new ``{name: count}`` dict."""
         return dict(self.__dict__)
 
 
 class BusEventKind(Enum):
+    """What a :class:`BusEvent` records."""
+
     ERROR_FRAME = "error_frame"
     TX_DROPPED = "tx_dropped"
     BUS_STATE = "bus_state"  #: bus_state changed
@@ -104,6 +111,8 @@ class BusEventKind(Enum):
 
 @dataclass(frozen=True)
 class BusEvent:
+    """One bus incident kept in ``CanTransport.events``: its kind, monotonic time [ns] and one-line text."""
+
     kind: BusEventKind
     time_ns: int
     text: str
@@ -217,6 +226,8 @@ class CanTransport:
         now_ns: Callable[[], int] = time.monotonic_ns,
         max_consecutive_tx_drops: int = DEFAULT_MAX_CONSECUTIVE_TX_DROPS,
     ) -> CanTransport:
+        """Open a bus (:func:`open_bus`) and wrap it; socketcan: log how the kernel's bitrate compares
+        with ``bitrate``. BusError if the interface is unsupported or cannot open."""
         iface = _interface(interface)
         bus = open_bus(iface, channel, bitrate, receive_own=receive_own, rcvbuf_bytes=rcvbuf_bytes)
         if iface is Interface.SOCKETCAN and bitrate is not None:
@@ -238,6 +249,7 @@ class CanTransport:
         return open_bus(self.interface, self.channel, self.bitrate)
 
     def close(self) -> None:
+        """Shut the bus down; idempotent, never raises a CAN/OS error. send/poll raise BusError after it."""
         if not self._closed:
             self._closed = True
             with contextlib.suppress(can.CanError, OSError):
@@ -258,19 +270,23 @@ class CanTransport:
         self._routes[arbitration_id] = _Route(handler, remote)
 
     def register_many(self, arbitration_ids: Iterable[int], handler: Handler) -> None:
+        """:meth:`register` ``handler`` (data frames only) for each of ``arbitration_ids``."""
         for a in arbitration_ids:
             self.register(a, handler)
 
     def unregister(self, arbitration_id: int) -> None:
+        """Drop the route of ``arbitration_id`` (its frames count as unknown ids again); no error if none."""
         self._routes.pop(arbitration_id, None)
 
     # --- state ---------------------------------------------------------------------------------
     @property
     def bus_state(self) -> BusState:
+        """The controller state folded from the error frames seen (ERROR_ACTIVE until one says otherwise)."""
         return self._bus_state
 
     @property
     def bus_off(self) -> bool:
+        """True while the controller is BUS_OFF (sticky until a restart error frame); the daemon trips on it."""
         return self._bus_state is BusState.BUS_OFF
 
     def _event(self, event: BusEvent) -> None:

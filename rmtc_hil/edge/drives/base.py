@@ -30,6 +30,8 @@ if TYPE_CHECKING:
 
 
 class DriveState(enum.Enum):
+    """Where a drive is in the configure -> enable -> disable lifecycle; FAULT is latched."""
+
     UNCONFIGURED = "unconfigured"
     CONFIGURED = "configured"
     ENABLED = "enabled"
@@ -49,16 +51,22 @@ class Feedback:
 
 
 class Drive(Protocol):
+    """What the loop and the daemon need of one drive: lifecycle, frames, feedback, command, stopping."""
+
     name: str
     node_id: int
     #: the fault the drive was in at start-up and that ``clear_faults`` cleared (None: there was none)
     cleared_at_start: str | None
 
     @property
-    def state(self) -> DriveState: ...
+    def state(self) -> DriveState:
+        """The lifecycle state; FAULT stays latched until a :meth:`clear_fault` or :meth:`enable` succeeds."""
+        ...
 
     @property
-    def fault_reason(self) -> str | None: ...
+    def fault_reason(self) -> str | None:
+        """The first latched fault's text, naming the drive (None when not faulted)."""
+        ...
 
     def arbitration_ids(self) -> tuple[int, ...]:
         """Identifiers this drive consumes (the transport routes them to on_frame)."""
@@ -70,15 +78,25 @@ class Drive(Protocol):
         in :attr:`cleared_at_start`."""
         ...
 
-    def enable(self, timeout_s: float = 1.0, clear_faults: bool = False) -> None: ...
+    def enable(self, timeout_s: float = 1.0, clear_faults: bool = False) -> None:
+        """Bring the configured drive to ENABLED (torque on); blocks up to ``timeout_s``.
 
-    def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None: ...
+        DriveError if not configured, DriveFault for a fault not to be cleared (``clear_faults``
+        False), TimeoutError_ naming the state it got stuck in. No-op when ENABLED already.
+        """
+        ...
+
+    def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
+        """Handle one received frame (``timestamp_ns``: the transport's monotonic receive time); may latch FAULT."""
+        ...
 
     def begin_cycle(self, now_ns: int) -> None:
         """Start of a control cycle (CiA 402: the master's SYNC is sent by the bus owner)."""
         ...
 
-    def read(self) -> Feedback: ...
+    def read(self) -> Feedback:
+        """The latest encoder sample (its ``sequence`` tells whether it is new). Never blocks."""
+        ...
 
     def write(self, u_v: float, now_ns: int) -> None:
         """Command the control-law effort u [V] (converted with the drive's scaling to torque)."""
@@ -88,11 +106,17 @@ class Drive(Protocol):
         """Heartbeat/watchdog checks; may latch FAULT. Cheap, called every cycle."""
         ...
 
-    def quick_stop(self) -> None: ...
+    def quick_stop(self) -> None:
+        """Zero torque through the drive's quick stop -> DISABLED (a latched FAULT stays). Never raises."""
+        ...
 
-    def disable(self) -> None: ...
+    def disable(self) -> None:
+        """Zero torque, power stage off -> DISABLED (FAULT stays). Never raises; idempotent; any state."""
+        ...
 
-    def clear_fault(self) -> None: ...
+    def clear_fault(self) -> None:
+        """Reset a latched FAULT -> DISABLED (enable() again to run); blocks; TimeoutError_ if it stays."""
+        ...
 
 
 class DriveBase:
@@ -141,9 +165,11 @@ class DriveBase:
         return f"{self.name} (node {self.node_id})"
 
     def arbitration_ids(self) -> tuple[int, ...]:
+        """Identifiers this drive consumes; the subclass defines them (:meth:`_register` routes them)."""
         raise NotImplementedError
 
     def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
+        """Handle one received frame of this drive; the subclass decodes its protocol."""
         raise NotImplementedError
 
     def _register(self) -> None:
@@ -153,10 +179,12 @@ class DriveBase:
     # --- state -------------------------------------------------------------------------------------
     @property
     def state(self) -> DriveState:
+        """The lifecycle state (FAULT stays latched until a successful clear_fault()/enable())."""
         return self._state
 
     @property
     def fault_reason(self) -> str | None:
+        """The first reason FAULT latched, prefixed with the drive's name and node (None when not faulted)."""
         return self._fault_reason
 
     def _latch_fault(self, reason: str) -> None:

@@ -102,6 +102,7 @@ class Cia402Master:
 
     # --- cyclic ----------------------------------------------------------------------------------
     def send_sync(self) -> bool:
+        """Send one SYNC (with a counter cycling 1..240 if ``sync_counter``); False if the TX queue dropped it."""
         if self.sync_counter:
             self._counter = self._counter % co.SYNC_COUNTER_MAX + 1
             data = co.encode_sync(self._counter)
@@ -124,6 +125,7 @@ class Cia402Master:
         self.send_sync()
 
     def send_nmt(self, command: co.NmtCommand, node_id: int = 0) -> bool:
+        """Send an NMT command to ``node_id`` (0: every node); False if the TX queue dropped it."""
         return self.transport.send(co.COB_NMT, co.encode_nmt(command, node_id))
 
     # --- start-up SDO session --------------------------------------------------------------------
@@ -221,6 +223,7 @@ class Cia402Drive(DriveBase):
             return None
 
     def arbitration_ids(self) -> tuple[int, ...]:
+        """This node's TPDO1, EMCY, heartbeat and both SDO COB-IDs."""
         return (self.tpdo1_cob, self.emcy_cob, self.heartbeat_cob, self.sdo_tx_cob, self.sdo_rx_cob)
 
     def _on_fault(self) -> None:
@@ -576,6 +579,7 @@ class Cia402Drive(DriveBase):
 
     @property
     def statusword_fault(self) -> bool:
+        """True if the latest statusword has the fault bit (bit 3) set; False before the first TPDO1."""
         return self.statusword is not None and bool(self.statusword & co.SW_FAULT)
 
 

@@ -52,17 +52,21 @@ class DriveGroup:
                 d.configure(clear_faults=clear_faults)
 
     def enable(self, timeout_s: float | None = None, clear_faults: bool = False) -> None:
+        """Enable the drives in order, each with ``timeout_s`` (default ``enable_timeout_s`` of the
+        config); blocks. The first failure raises and leaves the drives before it enabled: disable()."""
         t = self.config.enable_timeout_s if timeout_s is None else timeout_s
         for d in self.drives:
             d.enable(t, clear_faults=clear_faults)
 
     def begin_cycle(self, now_ns: int) -> None:
+        """Start a control cycle: the master's heartbeat if due and SYNC (CiA 402), then each drive's."""
         if self.master is not None:
             self.master.begin_cycle(now_ns)
         for d in self.drives:
             d.begin_cycle(now_ns)
 
     def sequences(self) -> list[int]:
+        """Each drive's current feedback sequence number, in ``drives`` order (for :meth:`all_fresh`)."""
         return [d.read().sequence for d in self.drives]
 
     def all_fresh(self, previous: Sequence[int]) -> Callable[[], bool]:
@@ -75,26 +79,33 @@ class DriveGroup:
         return done
 
     def supervise(self, now_ns: int) -> None:
+        """Run every drive's heartbeat/watchdog check for this cycle; may latch FAULT. Never blocks."""
         for d in self.drives:
             d.supervise(now_ns)
 
     @property
     def any_fault(self) -> bool:
+        """True if any drive has latched FAULT."""
         return any(d.state is DriveState.FAULT for d in self.drives)
 
     def quick_stop(self) -> None:
+        """Quick-stop every drive (zero torque). Never raises."""
         for d in self.drives:
             d.quick_stop()
 
     def disable(self) -> None:
+        """Disable every drive (zero torque, power stage off). Never raises; idempotent."""
         for d in self.drives:
             d.disable()
 
     def close(self) -> None:
+        """Shut the bus down (after disable()); idempotent."""
         self.transport.close()
 
 
 def build_transport(cfg: DrivesConfig, *, now_ns: Callable[[], int] = time.monotonic_ns) -> CanTransport:
+    """Open the ``bus:`` of ``cfg`` as a :class:`CanTransport` that stamps frames with ``now_ns``; BusError
+    if it cannot."""
     bus = cfg.bus
     return CanTransport.open(
         bus.interface, bus.channel, bus.bitrate, now_ns=now_ns, max_consecutive_tx_drops=cfg.max_consecutive_tx_drops

@@ -47,6 +47,8 @@ _STEP_S = 0.005  #: enable/clear_fault: feed the watchdog and re-check this ofte
 
 @dataclass(frozen=True)
 class ODriveOptions:
+    """Times and the firmware of one ODrive axis (built from the ``drives:`` config by the factory)."""
+
     heartbeat_timeout_s: float = 0.2
     configure_timeout_s: float = 2.0
     cycle_period_s: float = 0.001
@@ -107,9 +109,11 @@ class ODriveDrive(DriveBase):
     # --- state ---------------------------------------------------------------------------------
     @property
     def axis_state(self) -> od.AxisState | None:
+        """The axis state from the latest heartbeat (None before the first one)."""
         return self.heartbeat.axis_state if self.heartbeat is not None else None
 
     def arbitration_ids(self) -> tuple[int, ...]:
+        """This axis's heartbeat and encoder-estimate ids, plus its firmware's Get_* report ids."""
         return (self.heartbeat_id, self.encoder_id, *self._report_ids)
 
     def _error_text(self, bits: int) -> str:
@@ -120,6 +124,10 @@ class ODriveDrive(DriveBase):
 
     # --- frames ----------------------------------------------------------------------------------
     def on_frame(self, arbitration_id: int, data: bytes, timestamp_ns: int) -> None:
+        """One frame of this axis: encoder estimates (turns -> m) make a new sample; a heartbeat with an
+        axis error, or leaving CLOSED_LOOP_CONTROL while ENABLED, latches FAULT (not before
+        configure()); Get_* answers are kept. A frame the firmware's table cannot decode raises
+        :class:`~rmtc_hil.errors.ProtocolError` (the transport counts it)."""
         if arbitration_id == self.encoder_id:
             pos, vel = od.unpack_encoder_estimates(data)
             self._new_sample(pos * self._m_per_turn, vel * self._m_per_turn, timestamp_ns)

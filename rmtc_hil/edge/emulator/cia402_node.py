@@ -97,15 +97,25 @@ class Host(Protocol):
     bank: PlantBank
     period_s: float
 
-    def send(self, arbitration_id: int, data: bytes | bytearray) -> None: ...
+    def send(self, arbitration_id: int, data: bytes | bytearray) -> None:
+        """Send a standard-id frame now, bypassing fault injection; a bus error is counted, never raised."""
+        ...
 
-    def send_cyclic(self, stage: int, msg: can.Message) -> None: ...
+    def send_cyclic(self, stage: int, msg: can.Message) -> None:
+        """Send stage ``stage``'s cyclic frame (TPDO1 / encoder estimates), subject to drop/delay injection."""
+        ...
 
-    def torque_limit_nm(self, stage: int) -> float | None: ...
+    def torque_limit_nm(self, stage: int) -> float | None:
+        """The injected torque limit [N·m] of stage ``stage`` now (None: no limit injected)."""
+        ...
 
-    def heartbeat_lost(self, stage: int) -> bool: ...
+    def heartbeat_lost(self, stage: int) -> bool:
+        """True while an injected lost-heartbeat fault should suppress stage ``stage``'s heartbeats."""
+        ...
 
-    def count(self, key: str, n: int = 1) -> None: ...
+    def count(self, key: str, n: int = 1) -> None:
+        """Add ``n`` to the emulator's counter ``key`` (reported by its summary)."""
+        ...
 
 
 class EmulatedNode:
@@ -304,6 +314,8 @@ class EmulatedCia402Drive(EmulatedNode):
     # ------------------------------------------------------------------------------------------
     @property
     def statusword(self) -> int:
+        """0x6041 (and TPDO1): the 402 state's bits, remote (bit 9) and, while a 0x607D software limit
+        cuts torque, internal limit active (bit 11)."""
         extra = co.SW_REMOTE | (co.SW_INTERNAL_LIMIT_ACTIVE if self.internal_limit else 0)
         return co.statusword_for_state(self.state, extra_bits=extra)
 
@@ -330,6 +342,8 @@ class EmulatedCia402Drive(EmulatedNode):
     # SDO (canopen LocalNode callbacks; may run on the Notifier thread)
     # ------------------------------------------------------------------------------------------
     def sdo_request(self, can_id: int, data: bytearray | bytes, timestamp: float) -> None:
+        """Serve one SDO request frame (``timestamp`` in s) through the LocalNode; ignored in STOPPED
+        and before boot-up, a reserved client command is aborted. May run on the Notifier thread."""
         if self.nmt in (co.NmtState.STOPPED, co.NmtState.BOOTUP):
             return  # no SDO in STOPPED (and before boot-up)
         self.host.count("sdo_requests")

@@ -182,6 +182,7 @@ class Emulator:
     # Host interface (used by the drives)
     # ------------------------------------------------------------------------------------------
     def send(self, arbitration_id: int, data: bytes | bytearray) -> None:
+        """Send a standard-id frame now (no injection, ``timeout=0``); a CanError is counted, never raised."""
         self._send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
     def _send(self, msg: can.Message) -> None:
@@ -207,12 +208,15 @@ class Emulator:
         self._send(msg)
 
     def torque_limit_nm(self, stage: int) -> float | None:
+        """The tightest active injected torque limit [N·m] of stage ``stage`` (None: none active)."""
         return self.faults.torque_limit_nm[stage]
 
     def heartbeat_lost(self, stage: int) -> bool:
+        """True while a LOST_HEARTBEAT fault is active on stage ``stage``."""
         return self.faults.heartbeat_lost[stage]
 
     def count(self, key: str, n: int = 1) -> None:
+        """Add ``n`` to ``stats[key]``."""
         self.stats[key] += n
 
     # ------------------------------------------------------------------------------------------
@@ -542,6 +546,7 @@ class Emulator:
         self._thread.start()
 
     def stop_background(self) -> None:
+        """Stop the :meth:`start_background` thread and join it (blocks up to 5 s); no-op if not running."""
         if self._thread is None:
             return
         self._stop.set()
@@ -549,6 +554,8 @@ class Emulator:
         self._thread = None
 
     def close(self) -> None:
+        """Stop the background thread and the SDO Notifier (if any); shut the buses down if it owns them
+        (``owns_buses``, as :meth:`open` sets). Idempotent."""
         if self._closed:
             return
         self._closed = True

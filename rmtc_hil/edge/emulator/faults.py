@@ -37,6 +37,8 @@ class FaultEvent:
 
 @dataclass
 class FaultInjector:
+    """The fault schedule of the stages ``stage_names`` and the per-stage flags :meth:`update` refreshes."""
+
     stage_names: tuple[str, ...]
     seed: int = 0
     period_s: float = 1e-3
@@ -54,6 +56,7 @@ class FaultInjector:
         self.fired: list[FaultSpec] = []
 
     def add(self, spec: FaultSpec) -> None:
+        """Schedule ``spec`` (on its stage, or every stage if it names none); ValueError for an unknown stage."""
         if spec.stage is None:
             stages = tuple(range(len(self.stage_names)))
         else:
@@ -122,4 +125,5 @@ class FaultInjector:
 
     @property
     def pending(self) -> int:
+        """How many scheduled faults have not finished yet (not started, or a window still open)."""
         return sum(1 for e in self._entries if not e.done)

@@ -99,6 +99,7 @@ class EmulatedOdriveAxis(EmulatedNode):
 
     # ------------------------------------------------------------------------------------------
     def boot(self, now_ns: int) -> None:
+        """Power up at ``now_ns``: the first heartbeat and one encoder estimate (y(t₀)); next heartbeat a period on."""
         self.booted = True
         self._send_heartbeat()
         self.send_estimates()
@@ -107,6 +108,8 @@ class EmulatedOdriveAxis(EmulatedNode):
     def handle(
         self, arbitration_id: int, data: bytes | bytearray, now_ns: int, is_remote: bool = False, dlc: int | None = None
     ) -> None:
+        """One frame addressed to the axis (feeds the watchdog): torque, axis state, controller mode,
+        Clear_Errors, Estop or a Get_* request; a malformed frame is counted (``rx_malformed``), never raised."""
         self._last_feed_ns = now_ns  # every frame addressed to the axis feeds the watchdog
         if arbitration_id == self.torque_id and not is_remote:
             try:
@@ -225,6 +228,8 @@ class EmulatedOdriveAxis(EmulatedNode):
             return t / self.scaling.torque_nm_per_v
 
     def send_estimates(self, cyclic: bool = True) -> None:
+        """Send Get_Encoder_Estimates of the last sample (turns, turns/s); ``cyclic``: through the host's
+        drop/delay injection, else at once (an RTR answer)."""
         i = self.index
         bank = self.host.bank
         sc = self.scaling
@@ -238,6 +243,7 @@ class EmulatedOdriveAxis(EmulatedNode):
             self.host.send(msg.arbitration_id, msg.data)
 
     def service(self, now_ns: int) -> None:
+        """Periodic work at ``now_ns``: the heartbeat when due (unless injected as lost) and the watchdog check."""
         nxt = self._next_hb_ns
         if nxt is not None and now_ns >= nxt:
             self._next_hb_ns = nxt + self._hb_ns

@@ -87,5 +87,6 @@ class PlantBank:
         return y
 
     def sample_all(self) -> None:
+        """:meth:`sample` every stage, in stage order (coarse, then fine)."""
         for i in range(len(self.plants)):
             self.sample(i)
