@@ -57,6 +57,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def finite_float(text: str) -> float:
+    """argparse type: a finite float (not nan or inf); ArgumentTypeError otherwise."""
     try:
         v = float(text)
     except ValueError:
@@ -81,6 +82,7 @@ def bounded_float(lo: float, hi: float, *, lo_open: bool = False) -> Callable[[s
 
 
 def bounded_int(lo: int, hi: int) -> Callable[[str], int]:
+    """argparse type: an integer in [lo, hi]; ArgumentTypeError otherwise."""
     def parse(text: str) -> int:
         try:
             v = int(text)
@@ -113,6 +115,7 @@ def out_file(text: str) -> str:
 
 
 def out_dir(text: str) -> str:
+    """argparse type: an output directory path, not empty (it need not exist yet)."""
     if not text.strip():
         raise argparse.ArgumentTypeError("expected a directory path, got an empty one")
     return text
@@ -131,6 +134,7 @@ def config_arg(text: str) -> str:
 
 
 def channel_arg(text: str) -> str:
+    """argparse type: a CAN channel name (can0, vcan0, a virtual bus: short, printable, no '/')."""
     from rmtc_hil.config.drives import check_channel
 
     try:
@@ -141,6 +145,7 @@ def channel_arg(text: str) -> str:
 
 
 def socket_path(text: str) -> str:
+    """argparse type: a control socket path, not empty and without a NUL byte."""
     if not text.strip() or "\0" in text:
         raise argparse.ArgumentTypeError("expected a socket file path, got an empty one")
     return text
@@ -152,6 +157,7 @@ seconds_arg = bounded_float(1e-3, MAX_SECONDS)  #: at least one cycle
 
 
 def nonneg_int(text: str) -> int:
+    """argparse type: an integer >= 0; ArgumentTypeError otherwise."""
     try:
         v = int(text)
     except ValueError:
@@ -217,6 +223,7 @@ examples:
 
 
 def examples_epilog(name: str) -> str | None:
+    """The ``examples:`` epilog of command ``name``'s ``--help`` from :data:`EXAMPLES` (None: it has none)."""
     lines = EXAMPLES.get(name)
     if not lines:
         return None
@@ -235,6 +242,7 @@ def _add_verbosity(p: argparse.ArgumentParser, *, after_command: bool) -> None:
 
 
 def verbosity_of(args: argparse.Namespace) -> Verbosity:
+    """The verbosity of the ``-v``/``-q`` counts given before and after the command, added up."""
     verbose = getattr(args, "verbose", 0) + getattr(args, "verbose_after", 0)
     quiet = getattr(args, "quiet", 0) + getattr(args, "quiet_after", 0)
     return Verbosity.from_counts(verbose, quiet)
@@ -249,6 +257,8 @@ def _finish_subparsers(sub: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``rmtc-hil`` parser with every command's subparser; CONFIG arguments are resolved (files read)
+    while parsing."""
     parser = _Parser(prog="rmtc-hil", description=__doc__.splitlines()[0] if __doc__ else None,
                      epilog=TOP_EPILOG)
     parser.add_argument("--version", action="version", version=f"rmtc-hil {__version__}",
@@ -408,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``rmtc-hil`` entry point: parse ``argv`` (default ``sys.argv[1:]``), run the command, return its
+    exit status; an RmtcError is one line on stderr and its exit code. In the main thread, stop signals
+    are installed first (a controlled stop) and restored on return."""
     from rmtc_hil.edge.signals import install_stop_signals
 
     restore: Callable[[], None] = lambda: None  # noqa: E731

@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil bench``: run the daemon against the emulator for ``--seconds``, print the timing (and
+    ``--floor``); exit status 0, or 1 if a drive faulted. UsageError for a config without an emulator."""
     path = args.config if args.config is not None else str(packaged_config("demo.yaml"))
     cfg = load_system(path)
     if cfg.emulator is None:

@@ -103,6 +103,8 @@ FINE_PULSE_TARGET_FRACTION = 0.1
 
 
 class DirectionTest(Enum):
+    """How ``check`` tests encoder direction: not at all, a torque pulse (``--pulse``) or a hand push (``--push``)."""
+
     NONE = "none"
     PULSE = "pulse"
     PUSH = "push"
@@ -110,6 +112,8 @@ class DirectionTest(Enum):
 
 @dataclass(frozen=True)
 class CheckOptions:
+    """The command line's choices for :func:`run_checks` (direction test, pulse size, push wait, emulator)."""
+
     direction: DirectionTest = DirectionTest.NONE
     pulse_fraction: float = pf.PULSE_FRACTION  #: of the axis's u_max_v
     push_timeout_s: float = PUSH_TIMEOUT_S
@@ -130,6 +134,7 @@ def _default_prompt(axis: str, text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil check CONFIG``: print the checks (lines, or ``--json``); exit status 0 when none FAILs, else 1."""
     cfg = load_system(args.config, bus=bus_override(args))
     direction = DirectionTest.PULSE if args.pulse else DirectionTest.PUSH if args.push else DirectionTest.NONE
     opts = CheckOptions(direction=direction, pulse_fraction=args.pulse_fraction, push_timeout_s=args.push_timeout,

@@ -69,6 +69,8 @@ def design_gains(cfg: SystemConfig) -> SystemConfig:
 
 
 def build_law(cfg: SystemConfig) -> Law:
+    """The configured control law with its gains as given (dual stage when ``control.fine`` is set), for the
+    drive timing of :func:`control_timing`; apply :func:`design_gains` first for ``design: rule``."""
     c = cfg.control
     period = cfg.loop.period_s
     tm = control_timing(cfg)
@@ -114,6 +116,8 @@ def bus_override(args: Any) -> BusOverride:
 
 
 def build_moves(cfg: SystemConfig) -> MoveQueue:
+    """The move queue: minimum-time plans on the nominal coarse plant, targets bounded by the coarse
+    safety limits [m], with the configured settle band, dwell and timeout."""
     c = cfg.control
     lim = cfg.safety.coarse
     return MoveQueue(
@@ -127,6 +131,8 @@ def build_moves(cfg: SystemConfig) -> MoveQueue:
 
 
 def recording_metadata(cfg: SystemConfig, source: str, analysis: LoopAnalysis | None = None) -> dict[str, Any]:
+    """The recording's metadata: drive timing, loop analysis, ``source`` (the command), versions, law,
+    bus, UTC start time and the whole config as plain JSON-ready values."""
     return {
         "drive_timing": control_timing(cfg).describe(cfg.loop.period_s),
         "loop_analysis": analysis.summary() if analysis is not None else None,
@@ -372,5 +378,6 @@ def _script_targets(cfg: SystemConfig) -> list[float]:
 
 
 def wall_clock_s() -> float:
+    """Monotonic seconds (``time.monotonic()``): for elapsed times, not the time of day."""
     return time.monotonic()
 

@@ -16,6 +16,8 @@ from rmtc_hil.errors import ConfigError
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil configs list|show NAME``: list the packaged configs or print one unchanged; exit status 0.
+    ConfigError for a misplaced or missing NAME, or a file over ``MAX_SHOW_BYTES``."""
     if args.action == "list":
         if args.name is not None:
             raise ConfigError("configs list takes no NAME (configs show NAME prints one)")

@@ -19,6 +19,8 @@ from rmtc_hil.errors import UsageError
 
 
 def build_request(action: str, position: float | None) -> dict[str, Any]:
+    """The request object for ``action`` (``move`` with ``position_m`` = ``position`` [m]); UsageError if
+    ``move`` has no position or another action has one."""
     if action == "move":
         if position is None:
             raise UsageError("move needs POS, the end-point target in metres (e.g. `rmtc-hil ctl move 0.01`)")
@@ -57,6 +59,8 @@ def human_line(reply: Mapping[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil ctl ACTION``: send one request to the daemon's socket and print its reply; exit status 0
+    when the daemon answered ok, 1 when it refused (reason on stderr); CtlError (exit 2) when none answers."""
     path = args.socket or default_socket_path()
     reply = request(path, build_request(args.action, args.position))
     ok = reply["ok"] is True

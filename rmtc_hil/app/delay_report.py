@@ -34,6 +34,7 @@ DURATION_S = 1.0
 
 
 def timings() -> list[tuple[str, DriveTiming]]:
+    """The section's drive timings, each with its label: 0, 1 and 2 periods of delay, and ``odrive-async``."""
     cia = preset("cia402-sync")
     return [("0 periods (ideal)", preset("ideal")), ("1 period (cia402-sync)", cia),
             ("2 periods (cia402-sync, d = 2)", cia.with_delay_samples(2)), ("odrive-async", preset("odrive-async"))]
@@ -41,6 +42,8 @@ def timings() -> list[tuple[str, DriveTiming]]:
 
 @dataclass(frozen=True)
 class Law:
+    """One law of the section: its label, controller kind, and whether it is the delay-aware design."""
+
     label: str
     kind: K
     aware: bool  #: delay-aware with the rule's gains (else the paper's gains, delay-unaware)
@@ -57,6 +60,8 @@ LAWS = (
 
 @dataclass
 class DelayData:
+    """Everything the section is rendered from: the seeds, per-case statistics, loop analyses, gains."""
+
     seeds: tuple[int, ...]
     #: (law index, timing index, case) -> statistics
     stats: dict[tuple[int, int, int], SeedStats]
@@ -72,6 +77,8 @@ def _gains(law: Law, tm: DriveTiming) -> ControllerGains:
 
 
 def delay_data(seeds: Sequence[int]) -> DelayData:
+    """Simulate every law of :data:`LAWS` on every timing and paper case 1–4 over ``seeds`` (CPU-bound:
+    many closed-loop runs), and analyse each law's loop on case 1."""
     stats: dict[tuple[int, int, int], SeedStats] = {}
     analysis: dict[tuple[int, int], LoopAnalysis | None] = {}
     gains: dict[tuple[int, int], ControllerGains] = {}
@@ -208,6 +215,8 @@ def render(d: DelayData) -> list[str]:
 
 
 def results(d: DelayData) -> dict[str, object]:
+    """The section's numbers as JSON-ready values for results.json: statistics per law/timing/case,
+    analyses and gains."""
     out: dict[str, object] = {}
     for (li, ti, case), s in d.stats.items():
         out[f"{LAWS[li].kind.value}/{'aware' if LAWS[li].aware else 'unaware'}/{timings()[ti][0]}/case{case}"] = {

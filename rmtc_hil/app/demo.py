@@ -21,6 +21,8 @@ LOOP_GRACE_S = 10.0
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil demo``: the scripted moves against the in-process emulator, then a summary line (or
+    ``--json``); exit status 0, 1 if a drive faulted, 2 for a config without an emulator section."""
     path = args.config if args.config is not None else str(packaged_config("demo.yaml"))
     cfg = load_system(path)
     if cfg.emulator is None:

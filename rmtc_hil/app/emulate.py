@@ -64,6 +64,9 @@ def attach_recorder(emu: Emulator, sink: TelemetrySink) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil emulate CONFIG``: serve the emulated drives on the bus until SIGINT/SIGTERM or
+    ``--duration`` (SIGUSR1 injects a drive fault, SIGUSR2 an encoder glitch); the summary goes to
+    stderr; exit status 0."""
     config, scaling = load_emulator_config(args.config)
     bus = config.bus
     config = dataclasses.replace(config, bus=dataclasses.replace(

@@ -20,6 +20,8 @@ log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil run CONFIG``: claim the control socket, start the drives and run the daemon until a
+    stop signal or ``--duration``; exit status 0, or 1 if a fault latched."""
     cfg = load_system(args.config, bus=bus_override(args))
     refuse_virtual_without_emulator(cfg, "run")
     if args.socket is not None:

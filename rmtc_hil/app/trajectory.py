@@ -12,6 +12,8 @@ from rmtc_hil.errors import UsageError
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil trajectory``: plan the move, print its switch and final times (or ``--json``), write
+    ``--csv`` if asked; exit status 0. UsageError for a bad argument or an unwritable CSV."""
     if args.a < 0:
         raise UsageError(f"--a: expected a number >= 0 (a = c/H), got {args.a}")
     coulomb = 0.0 if args.coulomb is None else args.coulomb
