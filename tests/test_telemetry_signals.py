@@ -20,6 +20,7 @@ from rmtc_hil.app.simulate import telemetry_table, write_telemetry
 from rmtc_hil.config.sim import load_sim_config
 from rmtc_hil.config.system import SystemConfig, load_system, packaged_config
 from rmtc_hil.core.controllers import ControlOutput
+from rmtc_hil.core.limits import CoarseLimits, FineLimits, SafetyConfig
 from rmtc_hil.core.sim import run
 from rmtc_hil.edge.loop import SimClock
 from rmtc_hil.edge.telemetry import (
@@ -36,6 +37,8 @@ from rmtc_hil.edge.telemetry import (
 from rmtc_hil.errors import TelemetryError
 
 REPO = Path(__file__).resolve().parents[1]
+#: a supervisor's limits, as the daemon's record holds them
+LIMITS = SafetyConfig(coarse=CoarseLimits(u_max_v=1.3), fine=FineLimits(range_m=5e-4, u_max_v=0.8))
 DOC = REPO / "docs" / "telemetry.md"
 CASE3 = str(REPO / "configs" / "paper" / "case3.yaml")
 DUAL = str(REPO / "configs" / "paper" / "dual_case3.yaml")
@@ -111,7 +114,7 @@ def _random_record(rng: random.Random) -> CycleRecord:
             setattr(o, f, rng.uniform(-2.0, 2.0))
         return o
 
-    rec = CycleRecord(coarse=law(), fine=law(), u1_max_v=1.3, u2_max_v=0.8, fine_range_m=5e-4,
+    rec = CycleRecord(coarse=law(), fine=law(), limits=LIMITS,
                       overruns=rng.randrange(100))
     for name in ("y1_m", "y2_m", "y_m", "ref_m", "u1_v", "u2_v"):
         setattr(rec, name, rng.uniform(-1.0, 1.0))
@@ -131,7 +134,7 @@ def test_the_generated_row_writer_stores_what_the_expressions_give(dual: bool) -
                for n in ast.walk(tree) if isinstance(n, ast.Subscript))
     rng = random.Random(7)
     row = np.full(len(ch), 12.5)
-    signals.write_constants(row, ch, CycleRecord(u1_max_v=1.3, u2_max_v=0.8, fine_range_m=5e-4))
+    signals.write_constants(row, ch, CycleRecord(limits=LIMITS))
     view = memoryview(row)
     for _ in range(300):
         rec = _random_record(rng)
@@ -183,7 +186,7 @@ def _daemon_run(channel: str) -> MemorySink:
 
 #: two signals a test adds, each by one table entry: one derived from record fields both producers
 #: fill (plotted beside the coarse effort), one a law output field nothing recorded so far
-HEADROOM = Signal("coarse/u_headroom_v", "V", "distance of the sent effort to +u_max", "u1_max_v - u1_v",
+HEADROOM = Signal("coarse/u_headroom_v", "V", "distance of the sent effort to +u_max", "limits.coarse.u_max_v - u1_v",
                   "coarse/u_headroom_v", "headroom", view="coarse_effort", color=(255, 255, 0, 255))
 ERROR_RATE = Signal("coarse/error_rate_mps", "m/s", "the error rate the coarse law used", "coarse.error_rate_mps",
                     "coarse/error_rate_mps", "{stage} ė")

@@ -332,12 +332,9 @@ def build_system(
                     sink.log_event(0, time.monotonic_ns(), drive_event_path(d.name),
                                    f"{d.name}: fault at start-up cleared (--clear-faults): {d.cleared_at_start}",
                                    EventLevel.WARN)
-        # the viewer draws the supervisor's clamp: what can reach a drive, whatever the law asks for
-        u_limits = (cfg.safety.coarse.u_max_v,) + ((cfg.safety.fine.u_max_v,) if cfg.dual and cfg.safety.fine else ())
         daemon = Daemon(
             group, law, moves, supervisor, sink, stats,
-            period_s=cfg.loop.period_s, u_limits_v=u_limits,
-            fine_range_m=cfg.safety.fine.range_m if cfg.dual and cfg.safety.fine else None,  # the supervisor's ±R
+            period_s=cfg.loop.period_s,
             peer=hand_over(emulator),  # the emulator now runs in the loop's thread: no hand-off per cycle
             ctl=ctl,
             reference_from_cycles=cfg.loop.reference_time is ReferenceTime.CYCLES,  # lockstep, other process

@@ -172,8 +172,6 @@ class Daemon:
         stats: LoopStats,
         *,
         period_s: float,
-        u_limits_v: tuple[float, ...],
-        fine_range_m: float | None = None,
         peer: Peer | None = None,
         ctl: CtlServer | None = None,
         reference_from_cycles: bool = False,
@@ -234,8 +232,8 @@ class Daemon:
         self.channels: Channels = sink.channels
         self.row = np.zeros(len(self.channels), dtype=np.float64)
         self._row_view = self.row.data  # a memoryview: stores through it cost less than numpy's __setitem__
-        self.record = CycleRecord(u1_max_v=u_limits_v[0], u2_max_v=u_limits_v[1] if self.n_axes > 1 else None,
-                                  fine_range_m=fine_range_m if self.dual else None)
+        # the viewer draws the supervisor's limits: what it clamps with, whatever the law asks for
+        self.record = CycleRecord(limits=supervisor.cfg)
         write_constants(self.row, self.channels, self.record)  # the limits: once
         self._write_row = compile_row_writer(self.channels)
         # drive state changes become events on events/drive/<name> (checked once per cycle)

@@ -31,6 +31,7 @@ from rmtc_hil.config.sim import SimConfig, load_sim_config, with_design
 from rmtc_hil.core.analysis import LoopAnalysis
 from rmtc_hil.core.controllers import ControllerKind
 from rmtc_hil.core.design import RULE_TEXT, GainDesign, analyse_scenario
+from rmtc_hil.core.limits import CoarseLimits, FineLimits, SafetyConfig
 from rmtc_hil.core.sim import DualStageScenario, SeedStats, SimResult, run_batch, seed_stats
 from rmtc_hil.core.sim import run as run_one
 from rmtc_hil.core.timing import TimingPreset
@@ -226,7 +227,9 @@ def telemetry_table(result: SimResult) -> tuple[Any, FloatArray, FloatArray, dic
     lim = u_limits(result)
     zero = np.zeros(n)
     rec = CycleRecord(
-        y1_m=s["y1"] if dual else s["y"], y_m=s["y"], ref_m=s["y_d"], u1_v=s["u"], u1_max_v=lim[0],
+        y1_m=s["y1"] if dual else s["y"], y_m=s["y"], ref_m=s["y_d"], u1_v=s["u"],
+        limits=SafetyConfig(coarse=CoarseLimits(u_max_v=lim[0]), fine=(
+            FineLimits(range_m=sc.fine_range_m, u_max_v=lim[1]) if isinstance(sc, DualStageScenario) else None)),
         coarse=law_values(velocity_mps=s["velocity_est"], u_feedback_v=s["u_feedback"], psi_hat_v=s["psi_hat"],
                           u_ff_v=s["u_ff"], u_nmc_v=s.get("u_nmc", zero)),
     )
@@ -234,8 +237,6 @@ def telemetry_table(result: SimResult) -> tuple[Any, FloatArray, FloatArray, dic
         assert isinstance(sc, DualStageScenario)
         rec.y2_m = s["y2"]
         rec.u2_v = s["u2"]
-        rec.u2_max_v = lim[1]
-        rec.fine_range_m = sc.fine_range_m
         # no velocity estimate of the fine stage is recorded; e* is the fine law's (clipped) error
         rec.fine = law_values(u_feedback_v=s["u2_feedback"], psi_hat_v=s["psi_hat2"], u_ff_v=zero,
                               u_nmc_v=s["u2_nmc"], error_m=s["e_star"])

@@ -19,9 +19,14 @@ plotted quantity, in the plot's unit), its legend, colour and width, and the blu
 Adding a signal: one :class:`Signal` entry here (and, when its value is not in the record yet, the
 value to the control output that fills it), then regenerate the docs. See docs/telemetry.md.
 
-An expression is a small arithmetic one (``ref_m - y1_m``, ``coarse.psi_hat_v``, ``-u1_max_v``):
-record fields, the law outputs' fields (``coarse.<field>``, ``fine.<field>``), numbers, ``+ - * /``
-and parentheses; anything else is refused when the table is checked (at import). A signal whose
+An expression is a small arithmetic one (``ref_m - y1_m``, ``coarse.psi_hat_v``,
+``-limits.coarse.u_max_v``): record fields, the law outputs' fields (``coarse.<field>``,
+``fine.<field>``), the supervisor's limits (``limits.coarse.<key>``, ``limits.fine.<key>``: the keys
+of :class:`~rmtc_hil.core.limits.CoarseLimits` / ``FineLimits``; a key that may be null only in a
+constant signal, ``limits.fine`` only in a dual-stage one), numbers,
+``+ - * /`` and parentheses; anything else is refused when the table is checked (at import).
+Adding a limit: its key in core/limits.py, the supervisor's use of it in core/safety.py, and its
+line here (three files). A signal whose
 expression reads a field that is None this cycle is not written: the daemon's row keeps its last
 value (the law outputs while the law is not stepped, the latency before the first one), the
 simulator's column is NaN (what it does not have: loop timing, the fine velocity estimate).
@@ -42,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from rmtc_hil.core.limits import CoarseLimits, FineLimits
 from rmtc_hil.edge.telemetry.channels import DROPPED_PATH, Channels, check_path
 from rmtc_hil.errors import TelemetryError
 
@@ -87,14 +93,22 @@ class CycleRecord:
     overruns: Value = field(default=None, metadata=_doc("overrun cycles so far", "None (NaN)"))
     latency_s: Value = field(default=None, metadata=_doc(
         "the last encoder frame received → torque frame sent; None before the first", "None (NaN)"))
-    u1_max_v: Value = field(default=None, metadata=_doc(
-        "the coarse stage's configured |u| limit", "the scenario's coarse |u| limit"))
-    u2_max_v: Value = field(default=None, metadata=_doc(
-        "the fine stage's configured |u| limit", "the scenario's fine |u| limit"))
-    fine_range_m: Value = field(default=None, metadata=_doc("the fine stroke limit R", "the scenario's R"))
+    limits: Any = field(default=None, metadata=_doc(
+        "the supervisor's limits (`SafetyConfig`): read as `limits.coarse.<key>`, `limits.fine.<key>`",
+        "the scenario's saturations and R as a `SafetyConfig`"))
 
 
 RECORD_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(CycleRecord))
+#: the record field holding the supervisor's limits (read as ``limits.<stage>.<key>``)
+LIMITS = "limits"
+#: the numeric keys of each stage's limits (:mod:`rmtc_hil.core.limits`), what ``limits.<stage>.<key>`` may read
+LIMIT_KEYS: dict[str, tuple[str, ...]] = {
+    stage: tuple(f.name for f in dataclasses.fields(cls) if f.type in ("float", "float | None", "int"))
+    for stage, cls in (("coarse", CoarseLimits), ("fine", FineLimits))
+}
+#: the limit keys that may be None (no such limit): read only by constant signals
+OPTIONAL_LIMIT_KEYS: frozenset[str] = frozenset(
+    f.name for cls in (CoarseLimits, FineLimits) for f in dataclasses.fields(cls) if "None" in str(f.type))
 #: record fields holding a law's output (read as ``coarse.<field>``)
 LAW_OUTPUTS: tuple[str, ...] = ("coarse", "fine")
 #: the fields of a law's output (:class:`rmtc_hil.core.controllers.ControlOutput`'s slots; a test
@@ -214,9 +228,9 @@ SIGNALS: tuple[Signal, ...] = (
            "coarse/effort_v", "u_ff", view="coarse_effort", color=_GREEN, width=1.2),
     Signal("coarse/u_nmc_v", "V", "null-motion control (NMC) input", "coarse.u_nmc_v",
            "coarse/effort_v", "NMC", view="coarse_effort", color=_PURPLE, width=1.2),
-    Signal("coarse/u_limit_pos_v", "V", "+ saturation limit", "u1_max_v",
+    Signal("coarse/u_limit_pos_v", "V", "+ saturation limit", "limits.coarse.u_max_v",
            "coarse/u_limit_v", "+u_max", view="coarse_effort", constant=True, color=_RED, width=1.0),
-    Signal("coarse/u_limit_neg_v", "V", "− saturation limit", "-u1_max_v",
+    Signal("coarse/u_limit_neg_v", "V", "− saturation limit", "-limits.coarse.u_max_v",
            "coarse/u_limit_v", "−u_max", view="coarse_effort", constant=True, color=_RED, width=1.0),
     Signal("fine/position_m", "m", "fine stage position (relative to the coarse stage)", "y2_m",
            "fine/position_mm", "{stage} measured", 1e3, dual_only=True),
@@ -237,15 +251,15 @@ SIGNALS: tuple[Signal, ...] = (
            "fine/effort_v", "u_ff", view="fine_effort", dual_only=True, color=_GREEN, width=1.2),
     Signal("fine/u_nmc_v", "V", "null-motion control (NMC) input", "fine.u_nmc_v",
            "fine/effort_v", "NMC", view="fine_effort", dual_only=True, color=_PURPLE, width=1.2),
-    Signal("fine/u_limit_pos_v", "V", "+ saturation limit", "u2_max_v",
+    Signal("fine/u_limit_pos_v", "V", "+ saturation limit", "limits.fine.u_max_v",
            "fine/u_limit_v", "+u_max", view="fine_effort", dual_only=True, constant=True, color=_RED, width=1.0),
-    Signal("fine/u_limit_neg_v", "V", "− saturation limit", "-u2_max_v",
+    Signal("fine/u_limit_neg_v", "V", "− saturation limit", "-limits.fine.u_max_v",
            "fine/u_limit_v", "−u_max", view="fine_effort", dual_only=True, constant=True, color=_RED, width=1.0),
     Signal("fine/stroke_m", "m", "fine stage relative displacement", "y2_m",
            "fine/stroke_um", "stroke", 1e6, view="stroke", dual_only=True),
-    Signal("fine/stroke_limit_pos_m", "m", "+R", "fine_range_m",
+    Signal("fine/stroke_limit_pos_m", "m", "+R", "limits.fine.range_m",
            "fine/stroke_limit_um", "+R", 1e6, view="stroke", dual_only=True, constant=True, color=_RED, width=1.0),
-    Signal("fine/stroke_limit_neg_m", "m", "−R", "-fine_range_m",
+    Signal("fine/stroke_limit_neg_m", "m", "−R", "-limits.fine.range_m",
            "fine/stroke_limit_um", "−R", 1e6, view="stroke", dual_only=True, constant=True, color=_RED, width=1.0),
     Signal("endpoint/position_m", "m", "end point y1 + y2", "y_m",
            "endpoint/position_mm", "{stage} measured", 1e3, view="endpoint"),
@@ -275,6 +289,7 @@ class _Expr:
     code: CodeType
     names: tuple[str, ...]  #: record fields it reads
     attrs: tuple[tuple[str, str], ...]  #: (law output, field) it reads
+    limits: tuple[tuple[str, str], ...] = ()  #: (stage, key) of the supervisor's limits it reads
 
 
 _BINOPS = (ast.Add, ast.Sub, ast.Mult, ast.Div)
@@ -290,6 +305,7 @@ def parse_expression(text: str) -> _Expr:
         raise TelemetryError(f"signal expression {text!r}: {exc.msg}") from None
     names: list[str] = []
     attrs: list[tuple[str, str]] = []
+    limits: list[tuple[str, str]] = []
 
     def visit(node: ast.AST) -> None:
         if isinstance(node, ast.BinOp) and isinstance(node.op, _BINOPS):
@@ -306,6 +322,17 @@ def parse_expression(text: str) -> _Expr:
                                      f"(record fields: {', '.join(f for f in RECORD_FIELDS if f not in LAW_OUTPUTS)})")
             if node.id not in names:
                 names.append(node.id)
+        elif (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Attribute)
+              and isinstance(node.value.value, ast.Name) and node.value.value.id == LIMITS):
+            stage, key = node.value.attr, node.attr
+            if key not in LIMIT_KEYS.get(stage, ()):
+                raise TelemetryError(f"signal expression {text!r}: {LIMITS}.{stage}.{key} is not a limit "
+                                     f"(limits.coarse.*: {', '.join(LIMIT_KEYS['coarse'])}; "
+                                     f"limits.fine.*: {', '.join(LIMIT_KEYS['fine'])})")
+            if LIMITS not in names:
+                names.append(LIMITS)
+            if (stage, key) not in limits:
+                limits.append((stage, key))
         elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in LAW_OUTPUTS:
             if node.attr not in LAW_FIELDS:
                 raise TelemetryError(f"signal expression {text!r}: {node.attr!r} is not a law output field "
@@ -322,7 +349,7 @@ def parse_expression(text: str) -> _Expr:
     if not names:
         raise TelemetryError(f"signal expression {text!r}: reads nothing from the record")
     return _Expr(text, ast.unparse(tree.body), compile(tree, f"<signal {text}>", "eval"), tuple(names),
-                 tuple(attrs))
+                 tuple(attrs), tuple(limits))
 
 
 def _evaluate(expr: _Expr, rec: CycleRecord) -> Value | None:
@@ -335,6 +362,9 @@ def _evaluate(expr: _Expr, rec: CycleRecord) -> Value | None:
         env[name] = v
     for obj, attr in expr.attrs:
         if getattr(env[obj], attr, None) is None:
+            return None
+    for stage, key in expr.limits:  # a single stage has no limits.fine; a limit may be unset (None)
+        if getattr(getattr(env[LIMITS], stage, None), key, None) is None:
             return None
     return eval(expr.code, {"__builtins__": {}}, env)
 
@@ -356,9 +386,14 @@ def check_table(signals: Sequence[Signal], views: Sequence[View] | None = None) 
         if s.path in seen:
             raise TelemetryError(f"signal {s.path}: listed twice")
         seen.add(s.path)
-        parse_expression(s.value)
-        if s.offline is not None:
-            parse_expression(s.offline)
+        for text in (s.value, s.offline):
+            for stage, key in parse_expression(text).limits if text is not None else ():
+                if stage == "fine" and not s.dual_only:
+                    raise TelemetryError(f"signal {s.path}: reads limits.fine.{key}, so it must be dual_only=True "
+                                         "(a single stage has no fine limits)")
+                if not s.constant and key in OPTIONAL_LIMIT_KEYS:
+                    raise TelemetryError(f"signal {s.path}: limits.{stage}.{key} may be null, so only a constant "
+                                         "signal may read it (a per-cycle store cannot skip it)")
         if s.view is not None and s.view not in keys:
             raise TelemetryError(f"signal {s.path}: no view {s.view!r} (views: {', '.join(sorted(keys))})")
         if not (s.scale > 0 and math.isfinite(s.scale)):
