@@ -29,6 +29,9 @@ class CoarseLimits:
     max_position_m: float = 1.0
     u_max_v: float = field_(10.0, gt=0.0, doc="|u| clamp [V]")
     du_max_v_per_s: float | None = field_(None, gt=0.0, doc="|du/dt| clamp [V/s] (null = none)")
+    max_velocity_mps: float | None = field_(
+        None, gt=0.0, doc="|velocity| trip level [m/s] from successive encoder samples (null = none); set it well "
+                          "above the noise, about 1.4·σ/period")
     trip_on_u_limit: bool = False  #: a request beyond u_max trips instead of clamping
     trip_on_rate_limit: bool = False  #: a request beyond the rate limit trips instead of clamping
 

@@ -63,6 +63,7 @@ class FaultReason(enum.Enum):
     BUS_OFF = "bus_off"
     ERROR_PASSIVE = "error_passive"
     NON_FINITE = "non_finite"  #: a NaN or infinite position or command
+    OVERSPEED = "overspeed"  #: a stage moved faster than its max_velocity_mps
     EXCEPTION = "exception"  #: the daemon caught an exception in its cycle
     EXTERNAL = "external"  #: any other caller-reported reason
 
@@ -91,8 +92,8 @@ class _Axis:
     """Per-axis limits and state (plain attributes; no allocation per cycle)."""
 
     __slots__ = (
-        "du_max", "gap", "held_u", "hi", "last_seq", "lo", "missing", "missing_total", "name", "position",
-        "range_action", "range_reason", "recovered", "seen", "trip_rate", "trip_u", "u_max",
+        "du_max", "gap", "held_u", "hi", "last_seq", "lo", "max_step_m", "missing", "missing_total", "name",
+        "position", "range_action", "range_reason", "recovered", "seen", "step_valid", "trip_rate", "trip_u", "u_max",
     )
 
     def __init__(self, name: str, lo: float, hi_or_r: float, limits: CoarseLimits | FineLimits,
@@ -114,6 +115,10 @@ class _Axis:
         self.gap = 0  #: length of the last completed gap (set at recovery)
         self.position = 0.0  #: last fresh position
         self.held_u = 0.0  #: the last command sent (held through missing frames)
+        v_max = getattr(limits, "max_velocity_mps", None)
+        #: the largest position change between samples one period apart (None: no velocity limit)
+        self.max_step_m = v_max * period_s if v_max is not None else None
+        self.step_valid = False  #: position holds the previous cycle's sample (no gap since)
 
 
 class Supervisor:
@@ -254,7 +259,14 @@ class Supervisor:
             return FrameStatus.TRIPPED
         if fresh:
             ax.seen = True
+            step = position_m - ax.position
+            consecutive = ax.step_valid and not ax.missing
             ax.position = position_m
+            ax.step_valid = True
+            if (enabled and consecutive and ax.max_step_m is not None and abs(step) > ax.max_step_m):
+                self.trip(FaultReason.OVERSPEED, f"{ax.name} moved {step:.6g} m in one period: "
+                                                 f"{abs(step) / self.period_s:.4g} m/s, above max_velocity_mps "
+                                                 f"{ax.max_step_m / self.period_s:.4g}")
             if ax.missing:
                 ax.gap = ax.missing
                 ax.missing = 0

@@ -201,6 +201,7 @@ VIEWS: tuple[View, ...] = (
     View("coarse_effort", "Coarse control effort (V)", 1, "RightTop"),
     View("fine_effort", "Fine control effort (V)", 1, "RightTop"),
     View("timing", "Loop timing (µs)", 1, "RightTop"),
+    View("velocity", "Coarse velocity (m/s) against its limit", 2, "RightTop"),
     View("counters", "Overruns, dropped samples", 2, "LeftTop", also=(DROPPED_PATH,)),
 )
 
@@ -217,7 +218,13 @@ SIGNALS: tuple[Signal, ...] = (
     Signal("coarse/error_m", "m", "reference_m − position_m", "ref_m - y1_m",
            "coarse/error_um", "{stage} error", 1e6, view="error"),
     Signal("coarse/velocity_mps", "m/s", "velocity estimate (the law's)", "coarse.velocity_mps",
-           "coarse/velocity_mps", "{stage} velocity"),
+           "coarse/velocity_mps", "{stage} velocity", view="velocity"),
+    Signal("coarse/velocity_limit_pos_mps", "m/s", "+ velocity limit (overspeed trip)",
+           "limits.coarse.max_velocity_mps",
+           "coarse/velocity_limit_mps", "+v_max", view="velocity", constant=True, color=_RED, width=1.0),
+    Signal("coarse/velocity_limit_neg_mps", "m/s", "− velocity limit (overspeed trip)",
+           "-limits.coarse.max_velocity_mps",
+           "coarse/velocity_limit_mps", "−v_max", view="velocity", constant=True, color=_RED, width=1.0),
     Signal("coarse/u_v", "V", "total control effort (saturated: what is sent)", "u1_v",
            "coarse/effort_v", "u (sent)", view="coarse_effort", color=_WHITE, width=2.0),
     Signal("coarse/u_feedback_v", "V", "PD / feedback part", "coarse.u_feedback_v",
@@ -540,7 +547,12 @@ def signal_values(channels: Channels, rec: CycleRecord, *, offline: bool = False
 
 
 def write_constants(row: Any, channels: Channels, rec: CycleRecord) -> None:
-    """Store the constant signals (limits) once; those whose field is None stay as they are."""
+    """Store the constant signals (limits) once; one that ``rec`` has no value for (a limit that is
+    not set) is NaN, a gap in the plot, never a line at 0."""
+    constant = {s.path for s in SIGNALS if s.constant}
+    for j, path in enumerate(channels.paths):
+        if path in constant:
+            row[j] = math.nan
     for j, v in signal_values(channels, rec, constant=True):
         row[j] = v
 
