@@ -39,7 +39,7 @@ loop:
 rt:
   enabled: false                   # vcan is a development bus; set true (and pacing: spin) for timing work
 safety:
-  coarse: {min_position_m: -0.2, max_position_m: 0.2, u_max_v: 1.3}
+  coarse: {min_position_m: -0.2, max_position_m: 0.2, u_max_v: 1.3, max_velocity_mps: 0.8}  # b·u_max/a = 0.65 m/s
   fine: {range_m: 0.0005, u_max_v: 1.3}
   following_error_m: 0.005
   missing_frames_hold: 10

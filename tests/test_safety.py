@@ -103,6 +103,28 @@ def test_position_limit_trips_and_latches() -> None:
     _assert_latched(sup, h, FaultReason.POSITION_LIMIT)
 
 
+def test_overspeed_trips_on_successive_samples_only() -> None:
+    """safety.coarse.max_velocity_mps: a step between samples one period apart beyond v_max·T trips
+    (a runaway: a reversed encoder, say); the same distance across a gap of missing frames does not."""
+    v_max = 0.5
+    sup, h = _enabled(coarse=CoarseLimits(min_position_m=-0.01, max_position_m=0.1, u_max_v=5.0,
+                                          max_velocity_mps=v_max))
+    y = 0.0
+    for _ in range(20):  # 0.49 m/s: below the limit
+        y += 0.49 * T
+        h.cycle(pos=(y, 0.0))
+    assert sup.mode is Mode.ENABLED
+    h.cycle(pos=(y, 0.0), fresh=(False, True))  # one missing frame: the next step spans two periods
+    y += 1.9 * v_max * T
+    h.cycle(pos=(y, 0.0))
+    assert sup.mode is Mode.ENABLED
+    y += 1.02 * v_max * T
+    h.cycle(pos=(y, 0.0))
+    assert sup.fault is FaultReason.OVERSPEED
+    assert "coarse moved" in sup.fault_message and "0.51 m/s, above max_velocity_mps 0.5" in sup.fault_message
+    _assert_latched(sup, h, FaultReason.OVERSPEED)
+
+
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_a_non_finite_position_trips(bad: float) -> None:
     """A NaN compares false with every limit: it was accepted as fresh feedback inside them."""

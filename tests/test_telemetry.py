@@ -77,9 +77,9 @@ def test_rerun_layout_groups_each_quantity_into_one_entity() -> None:
     assert by["endpoint/position_mm"].scale == 1e3 and by["fine/stroke_um"].scale == 1e6
     assert by["loop/timing_us"].channels == ("loop/lateness_s", "loop/compute_s", "loop/latency_s")
     constant = {e.entity for e in layout if not e.per_cycle}
-    assert constant == {"coarse/u_limit_v", "fine/u_limit_v", "fine/stroke_limit_um"}
+    assert constant == {"coarse/u_limit_v", "coarse/velocity_limit_mps", "fine/u_limit_v", "fine/stroke_limit_um"}
     assert set(per_cycle_channels(ch)) == set(ch.paths) - {c for e in layout if not e.per_cycle for c in e.channels}
-    assert len(layout) == 16 and len(ch.paths) == 32  # 32 channels in 16 entities
+    assert len(layout) == 17 and len(ch.paths) == 34  # 34 channels in 17 entities
     lp = logged_paths(ch)
     assert {"endpoint/error_um", "coarse/effort_v", "fine/stroke_um", "telemetry/dropped"} <= set(lp)
     # a channel outside every group is an entity of its own

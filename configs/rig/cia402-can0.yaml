@@ -70,6 +70,7 @@ safety:
     min_position_m: -0.05          # CHANGE: the coarse travel the daemon allows, in the drive's frame, with room
     max_position_m: 0.05           # CHANGE: to stop before the hard stops; outside it, enabled = a trip
     u_max_v: 1.3                   # the supervisor's |u| clamp [V] (≥ control.gains.u_max_v)
+    max_velocity_mps: 0.8          # CHANGE: overspeed trip, above what the stage reaches under control (b·u_max/a)
   fine:
     range_m: 0.0005                # ≤ control.fine.range_m
     range_action: clamp            # at ±R, a command pushing further out is zeroed (trip: a latched fault)
