@@ -77,13 +77,18 @@ class StageLaw(Protocol):
         """(L, −age): the reference is also read at t + L and t − age (0, 0 for a delay-unaware law)."""
         ...
 
-    def step(self, k: int, y1: float, y2: float, ref: ReferenceSample) -> StageCommand: ...
+    def step(self, k: int, y1: float, y2: float, ref: ReferenceSample) -> StageCommand:
+        """One step at cycle ``k`` from the measured positions y1, y2 [m] (y2 = 0 without a fine stage) and
+        the reference: the commands [V] before the supervisor's clamp, and each stage's output."""
+        ...
 
     def record_sent(self, u: list[float]) -> None:
         """The commands as the supervisor clamped them, the ones the drives got (observers, predictor)."""
         ...
 
-    def reset(self, y1: float, y2: float) -> None: ...
+    def reset(self, y1: float, y2: float) -> None:
+        """At rest at the measured positions y1, y2 [m] (a re-anchor after a recovery)."""
+        ...
 
     def velocity_mps(self) -> float:
         """The coarse stage's velocity estimate (a re-anchored move starts from it)."""
@@ -107,16 +112,21 @@ class SingleStageLaw:
         self.reference_offsets_s = law.reference_offsets_s
 
     def step(self, k: int, y1: float, y2: float, ref: ReferenceSample) -> StageCommand:
+        """The tracking law on y1 [m]; y2 is ignored, u2 = 0 and ``fine`` is None. ``coarse`` is the law's
+        own output object, overwritten by the next step."""
         out = self.law.step(k, y1, ref)
         return StageCommand(float(out.u_v), 0.0, out, None)
 
     def record_sent(self, u: list[float]) -> None:
+        """Give ``u[0]``, the clamped command [V] the drive got, to the law's observers and predictor."""
         self.law.record_sent(u[0])
 
     def reset(self, y1: float, y2: float) -> None:
+        """Reset the law at rest at y1 [m]; y2 is ignored."""
         self.law.reset(y1)
 
     def velocity_mps(self) -> float:
+        """The law's last velocity estimate [m/s]."""
         return float(self.law.out.velocity_mps)
 
 
@@ -128,16 +138,21 @@ class DualStageLaw:
         self.reference_offsets_s = law.reference_offsets_s
 
     def step(self, k: int, y1: float, y2: float, ref: ReferenceSample) -> StageCommand:
+        """The dual-stage law on y1, y2 [m]: u1, u2 [V] as it saturated them, and the coarse and fine
+        outputs (the law's own objects, overwritten by the next step)."""
         out = self.law.step(k, y1, y2, ref)
         return StageCommand(float(out.u1_v), float(out.u2_v), out.coarse, out.fine)
 
     def record_sent(self, u: list[float]) -> None:
+        """Give ``u[0]``, ``u[1]``, the clamped commands [V] the drives got, to each stage's observers."""
         self.law.record_sent(u[0], u[1])
 
     def reset(self, y1: float, y2: float) -> None:
+        """Reset both stages at rest at y1, y2 [m]."""
         self.law.reset(y1, y2)
 
     def velocity_mps(self) -> float:
+        """The coarse stage's last velocity estimate [m/s]."""
         return float(self.law.coarse.out.velocity_mps)
 
 
@@ -546,6 +561,10 @@ class Daemon:
             self._log_drive_states(self.k, time.monotonic_ns())
 
     def summary(self) -> dict[str, Any]:
+        """The run's outcome, a new dict: moves completed and settled, faults (at least 1 if the supervisor
+        ends in FAULT), the latched fault's text or None, the largest following error [m] while enabled,
+        and the drives' faults cleared at start-up (``--clear-faults``). Reads the loop's state unlocked:
+        call it once the loop has stopped."""
         return {
             "moves_completed": self.moves.completed,
             "moves_settled": self.moves.settled,

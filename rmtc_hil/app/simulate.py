@@ -46,6 +46,8 @@ log = logging.getLogger(__name__)
 
 
 def parse_controller(text: str) -> ControllerKind:
+    """The :class:`ControllerKind` whose value is ``text`` (``rmtc``, ``rmtc-ff``, ``pd``, …); UsageError,
+    listing the allowed values, otherwise."""
     for k in ControllerKind:
         if text == k.value:
             return k
@@ -54,6 +56,8 @@ def parse_controller(text: str) -> ControllerKind:
 
 
 def apply_controller(cfg: SimConfig, text: str | None) -> SimConfig:
+    """``--controller``: the config with ``text``'s law (the coarse law of a dual stage); unchanged when
+    None. UsageError for an unknown name or a PTOS law on the dual stage."""
     if text is None:
         return cfg
     kind = parse_controller(text)
@@ -105,6 +109,8 @@ def choose_seeds(cfg: SimConfig, seed: int | None, seeds: int | None) -> tuple[l
 
 
 def mode_labels(modes: dict[str, Any]) -> dict[str, Any]:
+    """The ``controller``, ``error_rate`` and ``input_delay_samples`` entries of a run's ``modes``
+    (None where absent), as the JSON output's top-level keys."""
     return {
         "controller": modes.get("controller"),
         "error_rate": modes.get("error_rate"),
@@ -113,6 +119,8 @@ def mode_labels(modes: dict[str, Any]) -> dict[str, Any]:
 
 
 def result_json(result: SimResult, analysis: LoopAnalysis | None = None) -> dict[str, Any]:
+    """The ``--json`` object of one run: its metrics, :func:`mode_labels`, ``seed``, ``modes`` and
+    ``loop_analysis`` (None without an analysis)."""
     out: dict[str, Any] = result.metrics.as_dict()
     out.update(mode_labels(result.modes))
     out["seed"] = result.seed
@@ -122,6 +130,8 @@ def result_json(result: SimResult, analysis: LoopAnalysis | None = None) -> dict
 
 
 def stats_json(stats: SeedStats, analysis: LoopAnalysis | None = None) -> dict[str, Any]:
+    """The ``--json`` object of ``--seeds N``: each metric's statistics, :func:`mode_labels`, ``seeds``,
+    ``modes`` and ``loop_analysis`` (None without an analysis)."""
     out: dict[str, Any] = stats.as_dict()
     out.update(mode_labels(stats.modes))
     out["seeds"] = list(stats.seeds)
@@ -170,6 +180,8 @@ def _header(cfg: SimConfig, modes: dict[str, Any], seeds: list[int]) -> str:
 
 
 def print_result(cfg: SimConfig, result: SimResult) -> None:
+    """Print one run on stdout: the header, then t_f, the settle times (also as multiples of t_f), the
+    errors, the fine stroke and samples at ±R (dual stage), and max |u| per stage, in µm, s and V."""
     m = result.metrics
     print(_header(cfg, result.modes, [result.seed]))
     d = m.as_dict()
@@ -187,6 +199,8 @@ def print_result(cfg: SimConfig, result: SimResult) -> None:
 
 
 def print_stats(cfg: SimConfig, stats: SeedStats) -> None:
+    """Print the statistics of ``--seeds N`` on stdout: mean, std, min and max of each metric and of max
+    |u| per stage (µm, s, V) and, for the settle times, how many runs settled."""
     print(_header(cfg, stats.modes, list(stats.seeds)))
     print(f"  {'':<22}{'mean':>12}{'std':>12}{'min':>12}{'max':>12}  settled/runs")
     d = stats.stats
@@ -251,6 +265,9 @@ def telemetry_table(result: SimResult) -> tuple[Any, FloatArray, FloatArray, dic
 
 def write_telemetry(result: SimResult, *, rrd: str | None, viewer: bool, connect: str | None,
                     name: str = "") -> None:
+    """Log the run through the telemetry layer: with only ``rrd``, a complete .rrd written offline;
+    with ``viewer`` and/or ``connect`` (and ``rrd`` when given), a RerunSink, closed at the end.
+    ``name`` becomes the recording's name. A non-loopback ``connect`` raises TelemetryError."""
     from rmtc_hil.edge.telemetry import SinkKind, log_simulation, open_sink
 
     ch, t, table, meta = telemetry_table(result)
@@ -271,6 +288,10 @@ def write_telemetry(result: SimResult, *, rrd: str | None, viewer: bool, connect
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil simulate``: load the config, apply the options, run the seed(s), write the plot and the
+    recording (both of the first seed) if asked, then print the result (``--json``: one object on
+    stdout; the loop analysis and design rule otherwise go to the log). Returns 0; a bad option raises
+    UsageError, a bad config ConfigError."""
     cfg = load_sim_config(args.config)
     cfg = apply_controller(cfg, args.controller)
     cfg = apply_timing(cfg, getattr(args, "drive_timing", None), getattr(args, "delay_samples", None),

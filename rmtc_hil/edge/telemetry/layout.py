@@ -43,6 +43,9 @@ class EntityLayout:
     widths: tuple[float, ...]
 
     def as_json(self) -> dict[str, object]:
+        """The entry stored in the recording's layout (:data:`LAYOUT_PATH`): channels, names, scale,
+        per_cycle; what :func:`~rmtc_hil.edge.telemetry.rerun_sink.read_rrd` maps series back by (indices,
+        colours and widths are left out)."""
         return {"channels": list(self.channels), "names": list(self.names), "scale": self.scale,
                 "per_cycle": self.per_cycle}
 

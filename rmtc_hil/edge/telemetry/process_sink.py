@@ -104,9 +104,16 @@ class ProcessRerunSink:
 
     @property
     def dropped(self) -> int:
+        """Cycles dropped because the shared-memory ring was full (the child fell behind, or died);
+        events dropped are counted apart, in ``events_dropped``."""
         return self._dropped
 
     def log_cycle(self, k: int, t_ns: int, values: NDArray[np.float64]) -> None:
+        """Copy cycle ``k`` (monotonic ``t_ns``, ``values`` laid out as ``channels.paths``) into the
+        preallocated shared-memory ring and publish it. Never blocks, takes no lock, allocates only small
+        temporaries; a full ring drops the cycle, counted in :attr:`dropped` (if the child has died, every
+        cycle from then on). ``values`` is not checked beyond numpy's assignment. One producer thread only;
+        not after :meth:`close`."""
         head = self._head
         if head - int(self._ctl[_TAIL]) >= self._cap:
             self._dropped += 1
@@ -120,12 +127,16 @@ class ProcessRerunSink:
         self._ctl[_HEAD] = head + 1  # publish after the row is written
 
     def log_event(self, k: int, t_ns: int, path: str, text: str, level: EventLevel) -> None:
+        """Queue an event for the child (``put_nowait``). Never waits for room: a full queue drops the
+        event, counted in ``events_dropped``. Not after :meth:`close` (the queue is closed: ValueError)."""
         try:
             self._events.put_nowait(("event", (k, t_ns, path, text, level.value)))
         except queue.Full:
             self.events_dropped += 1
 
     def set_metadata(self, meta: Mapping[str, object]) -> None:
+        """Send run metadata to the child (a shallow copy of ``meta``; its values must pickle). Waits up to
+        5 s for room in the event queue, then raises :class:`queue.Full`: call it before the loop, not from it."""
         self._events.put(("meta", dict(meta)), timeout=5.0)
 
     def flush(self, timeout_s: float = 10.0) -> None:

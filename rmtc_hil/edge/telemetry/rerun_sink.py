@@ -392,10 +392,13 @@ class RerunSink:
     # --- producer side (hot path) ------------------------------------------------------------
     @property
     def dropped(self) -> int:
+        """Cycles dropped: the ring was full (the drain thread fell behind or is paused), or logged after
+        :meth:`close`."""
         return self._ring.dropped
 
     @property
     def events_dropped(self) -> int:
+        """Events dropped: the event queue was full, or logged after :meth:`close`."""
         return self._events.dropped
 
     @property
@@ -405,9 +408,15 @@ class RerunSink:
 
     @property
     def closed(self) -> bool:
+        """True once :meth:`close` has been called (from then on, cycles and events are dropped and counted)."""
         return self._closed
 
     def log_cycle(self, k: int, t_ns: int, values: F64) -> None:
+        """Copy cycle ``k`` (monotonic ``t_ns``, ``values`` laid out as ``channels.paths``) into the ring.
+
+        Never blocks: no lock, only small temporaries allocated; the drain thread sends it later. A full
+        ring or a closed sink drops the cycle, counted in :attr:`dropped`. Raises TelemetryError if
+        ``values`` is not of shape (n_channels,). One producer thread only."""
         self._log_mono_ns = _monotonic_ns()
         if self._t0_ns is None:
             self._t0_ns = t_ns
@@ -419,6 +428,8 @@ class RerunSink:
         self._ring.push(k, t_ns, values)
 
     def log_event(self, k: int, t_ns: int, path: str, text: str, level: EventLevel) -> None:
+        """Queue an event for the drain thread (allocates one small tuple). Never blocks: a full queue or a
+        closed sink drops it, counted in :attr:`events_dropped`."""
         if self._t0_ns is None:
             self._t0_ns = t_ns
         if self._closed:
@@ -427,6 +438,10 @@ class RerunSink:
         self._events.push(Event(k, t_ns, path, text, level))
 
     def set_metadata(self, meta: Mapping[str, object]) -> None:
+        """Send run metadata now: a markdown document at :data:`META_PATH` (static), the flattened values as the
+        recording property ``rmtc`` (dots become underscores), ``recording_name``/``name`` as the recording's
+        name; ``rerun_sdk`` is added when absent. Blocks: it takes the send lock (waits for a batch the drain
+        thread is sending) and calls Rerun. Call it before the loop, not from it."""
         if "rerun_sdk" not in meta:
             meta = {**meta, "rerun_sdk": rr.__version__}
         flat = _flat_meta(meta)
@@ -445,6 +460,7 @@ class RerunSink:
         self._running.clear()
 
     def resume(self) -> None:
+        """Start draining again after :meth:`pause`."""
         self._running.set()
 
     # --- consumer side -----------------------------------------------------------------------
@@ -697,6 +713,13 @@ def install_close_on_signal(
 # Reading recordings back (tests, `identify --recording`)
 @dataclass
 class ScalarSeries:
+    """One scalar entity read back from a recording, sorted by cycle.
+
+    ``cycle``: the cycle index k; ``monotonic_ns``: ns since the sink's first logged t_ns (zeros without
+    that timeline); ``values``: shape (n,) per channel (in :attr:`RrdContents.scalars`, SI units through
+    the stored layout), or (n, series) per entity (in :attr:`RrdContents.entities`, as recorded, NaN
+    where a row has fewer series)."""
+
     cycle: I64
     monotonic_ns: I64
     values: F64
@@ -704,6 +727,9 @@ class ScalarSeries:
 
 @dataclass
 class TextEntry:
+    """One text-log row read back from a recording: its cycle, monotonic time [ns], text and level name
+    (``""`` when the recording has no levels)."""
+
     cycle: int
     monotonic_ns: int
     text: str
@@ -712,6 +738,9 @@ class TextEntry:
 
 @dataclass
 class RrdContents:
+    """What :func:`read_rrd` found in a recording: scalars per channel and per entity, text logs per
+    entity, static entities and documents, recording properties, the blueprint count, the application id."""
+
     #: per channel path, in SI units, mapped back through the stored layout (``coarse/u_v``,
     #: ``endpoint/error_m``, ``telemetry/dropped``); an entity without a layout entry as it is
     scalars: dict[str, ScalarSeries] = field(default_factory=dict)

@@ -156,6 +156,7 @@ class Signal:
 
     @property
     def leaf(self) -> str:
+        """The last component of :attr:`path` (``coarse/position_m`` → ``position_m``)."""
         return self.path.rpartition("/")[2]
 
     @property
@@ -165,6 +166,7 @@ class Signal:
 
     @property
     def offline_value(self) -> str:
+        """The simulator's expression: :attr:`offline` if given, else :attr:`value`."""
         return self.offline if self.offline is not None else self.value
 
 

@@ -49,7 +49,10 @@ class TelemetrySink(Protocol):
         """Run metadata (config used, versions, controller mode, start time)."""
         ...
 
-    def flush(self) -> None: ...
+    def flush(self) -> None:
+        """Hand on everything logged so far. May block for seconds (the Rerun sinks wait for their writer):
+        never from the loop."""
+        ...
 
     def close(self) -> None:
         """Idempotent; flushes everything."""
@@ -57,6 +60,8 @@ class TelemetrySink(Protocol):
 
 
 class Event(NamedTuple):
+    """One logged event, as a sink queues or keeps it: the arguments of :meth:`TelemetrySink.log_event`."""
+
     k: int
     t_ns: int
     path: str
@@ -96,6 +101,9 @@ class CycleRing:
         return self._head - self._tail
 
     def push(self, k: int, t_ns: int, values: F64) -> bool:
+        """Producer side: copy one cycle into the next free slot and publish it; False (and ``dropped``
+        counted) when the ring is full. Never blocks, allocates nothing beyond small ints; the shape of
+        ``values`` is not checked here. One producer thread only."""
         head = self._head
         if head - self._tail >= self.capacity:
             self.dropped += 1
@@ -108,6 +116,8 @@ class CycleRing:
         return True
 
     def pop_all(self, max_rows: int | None = None) -> CycleBatch | None:
+        """Consumer side: the oldest queued cycles (at most ``max_rows``; all when None) as owned copies,
+        their slots released; None when there is nothing. Allocates the batch. One consumer thread only."""
         tail = self._tail
         head = self._head
         n = head - tail
@@ -140,18 +150,23 @@ class NullSink:
         self.closed = False
 
     def log_cycle(self, k: int, t_ns: int, values: F64) -> None:
+        """Count the cycle in ``cycles`` and discard it. Never blocks; checks nothing."""
         self.cycles += 1
 
     def log_event(self, k: int, t_ns: int, path: str, text: str, level: EventLevel) -> None:
+        """Count the event in ``events`` and discard it. Never blocks."""
         self.events += 1
 
     def set_metadata(self, meta: Mapping[str, object]) -> None:
+        """Discard the metadata."""
         pass
 
     def flush(self) -> None:
+        """Nothing to flush."""
         pass
 
     def close(self) -> None:
+        """Set ``closed``; later calls are still counted, nothing is refused."""
         self.closed = True
 
 
@@ -191,6 +206,9 @@ class MemorySink:
         self._k, self._t, self._v = k, t, v
 
     def log_cycle(self, k: int, t_ns: int, values: F64) -> None:
+        """Append cycle ``k`` (a copy of ``values``). Never blocks, but allocates when the arrays double;
+        past ``max_cycles`` or after :meth:`close` the cycle is dropped, counted in ``dropped``. Raises
+        TelemetryError if ``values`` is not of shape (n_channels,)."""
         _check_values(self.channels, values)
         if self.closed or (self.max_cycles is not None and self._n >= self.max_cycles):
             self.dropped += 1
@@ -218,28 +236,35 @@ class MemorySink:
         self._n += room
 
     def log_event(self, k: int, t_ns: int, path: str, text: str, level: EventLevel) -> None:
+        """Append the event to ``events`` (unbounded, and kept even after :meth:`close`)."""
         self.events.append(Event(k, t_ns, path, text, level))
 
     def set_metadata(self, meta: Mapping[str, object]) -> None:
+        """Merge ``meta`` into ``metadata`` (later keys win)."""
         self.metadata.update(meta)
 
     def flush(self) -> None:
+        """Nothing to flush: everything is in memory already."""
         pass
 
     def close(self) -> None:
+        """Set ``closed``: later cycles are dropped and counted; what was logged stays readable."""
         self.closed = True
 
     # --- read access -------------------------------------------------------------------------
     @property
     def n_cycles(self) -> int:
+        """Cycles kept so far."""
         return self._n
 
     @property
     def k(self) -> I64:
+        """Cycle indices of the kept cycles, shape (n_cycles,): a view, like :attr:`values`."""
         return self._k[: self._n]
 
     @property
     def t_ns(self) -> I64:
+        """Monotonic times [ns] of the kept cycles, shape (n_cycles,): a view, like :attr:`values`."""
         return self._t[: self._n]
 
     @property
@@ -248,6 +273,8 @@ class MemorySink:
         return self._v[: self._n]
 
     def column(self, path: str) -> F64:
+        """One channel's values over the kept cycles, shape (n_cycles,): a view. TelemetryError if ``path``
+        is not a channel."""
         return self._v[: self._n, self.channels.index(path)]
 
 
@@ -260,6 +287,8 @@ class EventQueue:
         self.dropped = 0
 
     def push(self, ev: Event) -> bool:
+        """Append ``ev``; False (and counted in ``dropped``) when the queue is full. Never blocks; one
+        producer and one consumer thread (deque's append and popleft are atomic)."""
         if len(self._q) >= self.capacity:
             self.dropped += 1
             return False
@@ -267,6 +296,7 @@ class EventQueue:
         return True
 
     def pop_all(self) -> list[Event]:
+        """Take every queued event, oldest first (a new list, empty when there is none)."""
         out: list[Event] = []
         q = self._q
         while q:
