@@ -82,7 +82,10 @@ def test_main_puts_logging_back_as_it_was(capsys: pytest.CaptureFixture[str]) ->
     assert "debug: rmtc-hil " in capsys.readouterr().err
 
 
-def test_canopen_records_go_through_the_cli_handler(capsys: pytest.CaptureFixture[str]) -> None:
+def test_canopen_records_go_through_the_cli_handler(capsys: pytest.CaptureFixture[str],
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    # handlers earlier tests of this process left on the canopen logger (pytest's, unnamed) are not ours
+    monkeypatch.setattr(logging.getLogger("canopen"), "handlers", [])
     co = logging.getLogger("canopen.sdo.server")
     restore = configure(Verbosity.NORMAL, "demo")
     try:

@@ -21,9 +21,14 @@ REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 
 
-def _shm() -> set[str]:
+def _shm(pid: int | None = None) -> set[str]:
+    """The telemetry segments in /dev/shm (``rmtc-hil-<pid>-<n>``), of process ``pid`` if given: the
+    machine may run other processes' sinks meanwhile (a check of all of them would see those)."""
+    from rmtc_hil.edge.telemetry.process_sink import SEGMENT_PREFIX
+
+    prefix = SEGMENT_PREFIX + (f"{pid}-" if pid is not None else "")
     try:
-        return {n for n in os.listdir("/dev/shm") if n.startswith("psm_")}
+        return {n for n in os.listdir("/dev/shm") if n.startswith(prefix)}
     except FileNotFoundError:
         return set()
 
@@ -63,7 +68,6 @@ def _check_recording(rrd: Path, started: bool) -> None:
 @pytest.mark.parametrize("when", ["start-up", "mid-move"])
 @pytest.mark.parametrize("sig", STOP_SIGNALS, ids=[s.name for s in STOP_SIGNALS])
 def test_demo_stops_cleanly_on_every_stop_signal(tmp_path: Path, sig: signal.Signals, when: str) -> None:
-    before = _shm()
     rrd = tmp_path / "d.rrd"
     proc = _start(["demo", "--loop", "--json", "--rrd", str(rrd)])
     try:
@@ -90,13 +94,12 @@ def test_demo_stops_cleanly_on_every_stop_signal(tmp_path: Path, sig: signal.Sig
     if when == "mid-move":
         assert started
     _check_recording(rrd, started)
-    assert _shm() <= before, "shared memory left behind"
+    assert not _shm(proc.pid), "shared memory left behind"
 
 
 @pytest.mark.parametrize("when", ["start-up", "mid-move"])
 @pytest.mark.parametrize("sig", STOP_SIGNALS, ids=[s.name for s in STOP_SIGNALS])
 def test_run_stops_cleanly_and_removes_its_socket(tmp_path: Path, sig: signal.Signals, when: str) -> None:
-    before = _shm()
     rrd, sock = tmp_path / "r.rrd", tmp_path / "ctl.sock"
     proc = _start(["run", str(REPO / "configs" / "demo.yaml"), "--socket", str(sock), "--rrd", str(rrd),
                    "--duration", "60"])
@@ -122,18 +125,18 @@ def test_run_stops_cleanly_and_removes_its_socket(tmp_path: Path, sig: signal.Si
         assert started
     assert not sock.exists(), "socket file left behind"
     _check_recording(rrd, started)
-    assert _shm() <= before, "shared memory left behind"
+    assert not _shm(proc.pid), "shared memory left behind"
 
 
 def test_three_sigints_keep_the_summary_and_leave_nothing_behind(tmp_path: Path) -> None:
     """Three SIGINTs lost the JSON summary and leaked shared memory: now the first is a controlled
     stop, the second an immediate one, and later ones wait for the exit path to finish."""
-    before = _shm()
     rrd = tmp_path / "d.rrd"
     proc = _start(["demo", "--loop", "--json", "--rrd", str(rrd)])
     try:
         _wait_for_control_line(proc)
         time.sleep(0.5)
+        assert _shm(proc.pid), "the recording's shared memory is not named after its process"
         for _ in range(3):
             proc.send_signal(signal.SIGINT)
             time.sleep(0.02)
@@ -144,7 +147,7 @@ def test_three_sigints_keep_the_summary_and_leave_nothing_behind(tmp_path: Path)
     assert proc.returncode == 0, err[-2000:]
     assert json.loads(out)["faults"] == 0
     _check_recording(rrd, True)
-    assert _shm() <= before
+    assert not _shm(proc.pid)
 
 
 def test_a_second_run_on_the_same_socket_touches_no_drive(tmp_path: Path) -> None:

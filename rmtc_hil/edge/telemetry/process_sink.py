@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import itertools
 import multiprocessing
 import os
 import queue
@@ -47,6 +48,15 @@ def _views(buf: Any, capacity: int, n: int) -> tuple[NDArray[np.int64], NDArray[
     return ctl, kt, vals
 
 
+SEGMENT_PREFIX = "rmtc-hil-"
+_segments = itertools.count()
+
+
+def _segment_name() -> str:
+    """A shared-memory name unique in this process and naming it: ``rmtc-hil-<pid>-<n>``."""
+    return f"{SEGMENT_PREFIX}{os.getpid()}-{next(_segments)}"
+
+
 class ProcessRerunSink:
     """The :class:`~rmtc_hil.edge.telemetry.sink.TelemetrySink` interface, Rerun in a child process."""
 
@@ -72,7 +82,9 @@ class ProcessRerunSink:
         self._n = len(channels)
         self._cap = capacity
         size = 8 * (_CTL + capacity * (2 + self._n))
-        self._shm = shared_memory.SharedMemory(create=True, size=size)
+        # named after this process (/dev/shm/rmtc-hil-<pid>-<n>): a leak is attributable, and a test can
+        # look for its own child's segments only
+        self._shm = shared_memory.SharedMemory(name=_segment_name(), create=True, size=size)
         self._ctl, self._kt, self._vals = _views(self._shm.buf, capacity, self._n)
         self._ctl[:] = 0
         ctx = multiprocessing.get_context("spawn")  # no fork of a process that has threads
