@@ -398,6 +398,48 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bus: also write t, u, y as CSV")
     p.set_defaults(module="identify")
 
+    p = sub.add_parser("tune", help="gains for an identified plant: margins + a Monte-Carlo sweep, configs to run")
+    p.add_argument("plant", type=config_arg, metavar="PLANT.yaml", help="the YAML `identify --out` wrote")
+    p.add_argument("--out", type=out_dir, default=None, metavar="DIR",
+                   help="write DIR/daemon.yaml, DIR/simulate.yaml, DIR/tune.png (default: print only)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (gains, poles, margins, worst settle)")
+    p.add_argument("--family", choices=["cia402", "odrive"], default="cia402",
+                   help="the drives: the daemon's protocol and the default timing preset (default cia402)")
+    p.add_argument("--drive-timing", choices=["ideal", "cia402-sync", "odrive-async"], default=None,
+                   help="timing preset instead of the family's (and of the identified delay)")
+    p.add_argument("--delay", type=bounded_float(0.0, 0.1), default=None, metavar="S",
+                   help="input delay (d + f)·T [s] (default: identified delay − lag, else the timing's)")
+    p.add_argument("--lag", type=bounded_float(0.0, 0.1), default=None, metavar="S",
+                   help="torque (current-loop) lag τ [s] (default: the timing's)")
+    p.add_argument("--noise", type=bounded_float(0.0, 1e-3), default=None, metavar="M",
+                   help="encoder noise σ [m] (default: the identified σ, the larger of the stages)")
+    p.add_argument("--ab-uncertainty", type=bounded_float(0.0, 0.8), default=0.2, metavar="F",
+                   help="robust to a and b within ×(1 ± F) (default 0.2)")
+    p.add_argument("--friction-uncertainty", type=bounded_float(0.0, 1.0), default=0.5, metavar="F",
+                   help="robust to friction within ×(1 ± F) (default 0.5)")
+    p.add_argument("--controller", choices=["rmtc-ff", "rmtc", "pd-po", "pd"], default="rmtc-ff",
+                   help="the (coarse) law (default rmtc-ff)")
+    p.add_argument("--distance", type=bounded_float(-10.0, 10.0), default=0.1, metavar="M",
+                   help="the representative move D [m] (default 0.1)")
+    p.add_argument("--fine-range", type=bounded_float(0.0, 0.1, lo_open=True), default=0.5e-3, metavar="M",
+                   help="the fine stage's travel ±R [m] (default 0.0005)")
+    p.add_argument("--u-max", type=bounded_float(1.0, 100.0, lo_open=True), default=1.3, metavar="V",
+                   help="the laws' |u| limit [V], above the plan's 1 V (default 1.3)")
+    p.add_argument("--candidates", type=bounded_int(1, 64), default=4, metavar="N",
+                   help="candidates of the rule's grid that meet the margins, swept (default 4)")
+    p.add_argument("--perturbations", type=bounded_int(0, 10_000), default=4, metavar="N",
+                   help="random plants in the uncertainty box besides the nominal one and its 8 corners (default 4)")
+    p.add_argument("--no-corners", action="store_true", help="sweep the nominal and random plants only")
+    p.add_argument("--seeds", type=bounded_int(1, 10_000), default=8, metavar="N", help="noise seeds per plant (8)")
+    p.add_argument("--seed", type=bounded_int(0, 2**63 - 1), default=0, help="the sweep's seed (default 0)")
+    p.add_argument("--jobs", type=bounded_int(1, 1024), default=None, metavar="N",
+                   help="local worker processes (default: every CPU; 1: in this process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDR",
+                   help="run the sweep on this Dask distributed scheduler (tcp://host:8786) instead")
+    p.add_argument("--baseline", choices=["paper"], default=None,
+                   help="also sweep the paper's gains, for comparison (never chosen)")
+    p.set_defaults(module="tune")
+
     p = sub.add_parser("bench", help="control-loop timing benchmark against the emulator")
     p.add_argument("--seconds", type=bounded_float(0.01, 3600.0), default=10.0,
                    help="seconds of random moves, 0.01 to 3600")
