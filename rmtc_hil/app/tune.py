@@ -52,6 +52,10 @@ OUT_FILES = ("daemon.yaml", "simulate.yaml", "tune.png")
 _FOUND_DELAY_KEYS = ("estimated_input_delay_s", "input_delay_estimate_s", "identified_input_delay_s")
 
 
+#: an identified delay this close to the family preset's (or within its 95 % interval) means the preset
+DELAY_SNAP_PERIODS = 0.1
+
+
 class Family(enum.Enum):
     """The drives of the rig: the daemon's protocol and the default timing preset."""
 
@@ -75,6 +79,7 @@ class PlantFile:
     fine: IdentifiedStage | None
     source: str
     found_delay_s: float | None  #: input delay + lag identification found or used (None: not stated, 0)
+    found_delay_ci95_s: float = 0.0  #: its 95 % half-width, when the file states one
 
 
 def _not_identify(path: str, why: str) -> ConfigError:
@@ -94,7 +99,7 @@ def read_plant(path: str) -> PlantFile:
                                                          if unknown else ""))
     fields = {f.name for f in dataclasses.fields(IdentifiedStage)}
     stages: dict[str, IdentifiedStage] = {}
-    delays: list[float] = []
+    delays: list[tuple[float, float]] = []
     for name in STAGE_NAMES:
         raw = data.get(name)
         if raw is None:
@@ -106,11 +111,14 @@ def read_plant(path: str) -> PlantFile:
         stages[name] = st
         found = next((raw[k] for k in _FOUND_DELAY_KEYS if isinstance(raw.get(k), int | float)), None)
         delay = float(found) if found is not None else st.input_delay_s
+        ci = raw.get("input_delay_ci95_s", 0.0)
+        ci = float(ci) if isinstance(ci, int | float) and not isinstance(ci, bool) and math.isfinite(ci) else 0.0
         if math.isfinite(delay) and delay > 0.0:
-            delays.append(delay)
+            delays.append((delay, abs(ci)))
     src = data.get("source", "")
+    worst = max(delays) if delays else None
     return PlantFile(path, stages["coarse"], stages.get("fine"), str(src) if src is not None else "",
-                     max(delays) if delays else None)
+                     worst[0] if worst else None, worst[1] if worst else 0.0)
 
 
 # --------------------------------------------------------------------------- the problem
@@ -128,9 +136,13 @@ def _problem(args: argparse.Namespace, plant: PlantFile) -> tu.TuneProblem:
         base = preset(args.drive_timing if explicit else family.timing)
     except ValueError as exc:
         raise UsageError(f"--drive-timing: {exc}") from None
+    found = None if explicit else plant.found_delay_s
+    # as identification states a delay: input delay + lag (the lag as given, else the preset's)
+    preset_delay = base.input_delay_s(period) + (base.torque_lag_s if args.lag is None else args.lag)
+    if found is not None and abs(found - preset_delay) <= max(plant.found_delay_ci95_s, DELAY_SNAP_PERIODS * period):
+        found = None  # identification agrees with the family's preset: keep the preset (its structure, its name)
     try:
-        timing = tu.timing_with(base, period, delay_s=args.delay, lag_s=args.lag,
-                                total_delay_s=None if explicit else plant.found_delay_s)
+        timing = tu.timing_with(base, period, delay_s=args.delay, lag_s=args.lag, total_delay_s=found)
         timing.validate_for(period)
     except ValueError as exc:
         raise UsageError(f"--delay/--lag: {str(exc).partition(': ')[2] or exc}") from None
@@ -152,10 +164,11 @@ def _ignore_sigint() -> None:  # pool workers: the parent handles Ctrl-C and can
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def run_chunks(chunks: Sequence[tu.Chunk], *, jobs: int | None = None, scheduler: str | None = None,
+def run_chunks(chunks: Sequence[tu.Chunk], *, jobs: int | None = None, scheduler: Any = None,
                progress: Callable[[int, int], None] | None = None) -> list[tu.ChunkResult]:
-    """Evaluate every chunk: in-process (``jobs`` 1), on a local process pool, or on the Dask
-    cluster at ``scheduler``. Returned in chunk order whatever order they finished in."""
+    """Evaluate every chunk: in-process (``jobs`` 1), on a local process pool, or on a Dask cluster
+    (``scheduler``: a connected ``dask.distributed.Client``, or its address). Returned in chunk order
+    whatever order they finished in."""
     n = len(chunks)
     done = 0
     out: dict[int, tu.ChunkResult] = {}
@@ -192,23 +205,31 @@ def run_chunks(chunks: Sequence[tu.Chunk], *, jobs: int | None = None, scheduler
     return [out[i] for i in range(n)]
 
 
-def _on_dask(chunks: Sequence[tu.Chunk], address: str) -> Iterable[tuple[int, tu.ChunkResult]]:
+def connect(address: str) -> Any:
+    """A ``dask.distributed.Client`` of the scheduler at ``address`` (UsageError, one line, if not)."""
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client
     except ImportError:
         raise UsageError("--scheduler needs dask.distributed: pip install 'rmtc-hil[dask]'") from None
     try:
-        client = Client(address, timeout="10s", set_as_default=False)
+        return Client(address, timeout="10s")
     except (OSError, TimeoutError, ValueError) as exc:
         raise UsageError(f"--scheduler: cannot connect to the Dask scheduler at {address[:80]!r}: "
                          f"{str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__}") from None
+
+
+def _on_dask(chunks: Sequence[tu.Chunk], scheduler: Any) -> Iterable[tuple[int, tu.ChunkResult]]:
+    from dask.distributed import as_completed
+
+    client = connect(scheduler) if isinstance(scheduler, str) else scheduler
     try:
         futs = client.map(tu.evaluate_chunk, list(chunks), pure=False)
         index = {f.key: i for i, f in enumerate(futs)}
         for fut in as_completed(futs):
             yield index[fut.key], fut.result()
     finally:
-        client.close()
+        if isinstance(scheduler, str):
+            client.close()
 
 
 # --------------------------------------------------------------------------- text
@@ -541,6 +562,16 @@ def tune(args: argparse.Namespace) -> dict[str, Any]:
         _check_out(out)
     size = tu.SweepSize(candidates=args.candidates, random_perturbations=args.perturbations, seeds=args.seeds,
                         corners=not args.no_corners)
+    client = connect(args.scheduler) if args.scheduler else None  # before the work: a bad address fails at once
+    try:
+        return _tune(args, plant, p, out, size, client)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _tune(args: argparse.Namespace, plant: PlantFile, p: tu.TuneProblem, out: Path | None, size: tu.SweepSize,
+          client: Any) -> dict[str, Any]:
     quiet = args.json
     if not quiet:
         info(f"tune: {'dual' if p.dual else 'single'} stage, {p.kind.value}, {p.timing.describe(p.period_s)}, "
@@ -563,7 +594,7 @@ def tune(args: argparse.Namespace) -> dict[str, Any]:
         n_rule = sum(c.margins_ok and c.source is tu.CandidateSource.RULE for c in cands)
         info(f"tune: {n_rule} candidates meet the margins; sweeping {len(chunks)} chunks "
              f"({len({ch.perturbation for ch in chunks})} plants × {size.seeds} seeds each) on {where}")
-    results = run_chunks(chunks, jobs=args.jobs, scheduler=args.scheduler,
+    results = run_chunks(chunks, jobs=args.jobs, scheduler=client,
                          progress=_progress(not quiet and sys.stderr.isatty()))
     choice = tu.choose(cands, results)
     chosen = next(c for c in cands if c.index == choice.chosen)
