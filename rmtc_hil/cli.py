@@ -425,8 +425,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the fine stage's travel ±R [m] (default 0.0005)")
     p.add_argument("--u-max", type=bounded_float(1.0, 100.0, lo_open=True), default=1.3, metavar="V",
                    help="the laws' |u| limit [V], above the plan's 1 V (default 1.3)")
-    p.add_argument("--candidates", type=bounded_int(1, 64), default=4, metavar="N",
-                   help="candidates of the rule's grid that meet the margins, swept (default 4)")
+    p.add_argument("--candidates", type=bounded_int(1, 64), default=3, metavar="N",
+                   help="candidates of the rule's grid that meet the margins, swept (default 3; dual stage: "
+                        "+ the first with a fine observer and with NMC off)")
     p.add_argument("--perturbations", type=bounded_int(0, 10_000), default=4, metavar="N",
                    help="random plants in the uncertainty box besides the nominal one and its 8 corners (default 4)")
     p.add_argument("--no-corners", action="store_true", help="sweep the nominal and random plants only")

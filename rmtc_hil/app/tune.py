@@ -247,11 +247,13 @@ def _ratio(x: float | None, t_f: float) -> str:
 
 
 def table(p: tu.TuneProblem, cands: Sequence[tu.Candidate], choice: tu.Choice) -> str:
-    """The candidates, their margins and sweeps, one line each (the chosen one marked *)."""
+    """The candidates, their margins and sweeps, one line each (the chosen one marked *): worst
+    settle / t_f and late runs (after 1.05·t_f or never) on the plants that can follow the plan, the
+    same on the identified plant, and the worst settle on every plant (+: some never settle)."""
     dual = p.dual
     head = (f"{'':2}{'#':>2}  {'candidate':<34}{'K_P':>9}{'K_D':>8}{'|z|max':>8}{'GM dB':>7}{'PM °':>6}{'DM ms':>7}"
-            + (f"{'fine PM':>8}" if dual else "") + f"{'|z| corners':>12}{'worst/t_f':>11}{'unsettled':>10}"
-            f"{'nominal':>9}{'all plants':>11}")
+            + (f"{'fine PM':>8}" if dual else "") + f"{'|z| corners':>12}{'worst/t_f':>11}{'late':>8}"
+            f"{'nominal':>9}{'late':>6}{'all plants':>11}")
     lines = [head]
     for c in cands:
         an = c.analysis
@@ -268,8 +270,11 @@ def table(p: tu.TuneProblem, cands: Sequence[tu.Candidate], choice: tu.Choice) -
             row += f"{'not swept':>11}"
         else:
             f = s.feasible
+            nom = s.nominal
             row += (f"{_ratio(f.worst_settle_s, s.t_f) if not f.unsettled else 'never':>11}"
-                    f"{f'{f.unsettled}/{f.runs}':>10}{_ratio(s.nominal.worst_settle_s, s.t_f):>9}"
+                    f"{f'{f.late}/{f.runs}':>8}"
+                    f"{_ratio(nom.worst_settle_s, s.t_f) if not nom.unsettled else 'never':>9}"
+                    f"{f'{nom.late}/{nom.runs}':>6}"
                     f"{_ratio(s.all.worst_settle_s, s.t_f) + ('' if not s.all.unsettled else '+'):>11}")
         lines.append(row)
     return "\n".join(lines)
@@ -327,6 +332,8 @@ def candidate_json(p: tu.TuneProblem, c: tu.Candidate, s: tu.CandidateScore | No
             "worst_settle_ratio": s.worst_ratio,
             "runs": s.feasible.runs,
             "unsettled": s.feasible.unsettled,
+            "late": s.feasible.late,
+            "nominal_late": s.nominal.late,
             "worst_perturbation": s.feasible.worst_perturbation,
             "nominal_worst_settle_s": s.nominal.worst_settle_s,
             "nominal_unsettled": s.nominal.unsettled,
@@ -650,7 +657,9 @@ def run(args: argparse.Namespace) -> int:
     f = s.feasible
     worst = "never (some runs)" if f.unsettled else f"{f.worst_settle_s:.4f} s = {s.worst_ratio:.3f}·t_f"
     print(f"chosen: #{chosen.index} {chosen.label}: worst settle {worst} over {f.runs} runs on the plants that can "
-          f"follow the plan (worst at {perts.get(f.worst_perturbation or 0, '?')}); t_f = {s.t_f:.4f} s")
+          f"follow the plan (worst at {perts.get(f.worst_perturbation or 0, '?')}), {f.late} after "
+          f"{tu.LATE_RATIO:g}·t_f; on the identified plant {_ratio(s.nominal.worst_settle_s, s.t_f)}·t_f; "
+          f"t_f = {s.t_f:.4f} s")
     infeasible = s.all.runs - f.runs
     if infeasible:
         a = s.all

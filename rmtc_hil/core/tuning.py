@@ -18,9 +18,14 @@ What ``rmtc-hil tune`` computes (:mod:`rmtc_hil.app.tune` does the I/O and runs 
    (:func:`rmtc_hil.core.sim.run_batch`). The seeds and the random perturbations are derived from
    one seed only (``numpy.random.SeedSequence``), and every candidate sees the same seeds and
    plants, so the result does not depend on where or in which order the chunks run.
-3. **Choice** (:func:`choose`): per candidate the worst settle time over the sweep (and how many
-   runs never settle); the best is the fewest unsettled runs, then the shortest worst settle; the
-   choice is the highest-bandwidth candidate within ``tolerance``·t_f of the best.
+3. **Choice** (:func:`choose`): per candidate the worst settle time over the sweep, how many runs
+   settle late (after 1.05·t_f) or never, on the identified plant and on the plants whose plan the
+   input can follow (:func:`plan_demand_v`: a plant that needs more than u_max for the plan is
+   slower than the plan whatever the gains; its runs are reported apart). The best has the fewest
+   late runs on the identified plant, then in the box, then the fewest that never settle, then the
+   shortest worst settle; the choice is the highest-bandwidth candidate as good as the best, within
+   ``tolerance``·t_f in the worst settle. For the dual stage the rule's choice is also swept with a
+   fine perturbation observer and with NMC off (which settles best depends on the friction).
 
 Everything here is deterministic and free of I/O and processes.
 """
@@ -63,12 +68,11 @@ from rmtc_hil.core.trajectory import MinimumTimeTrajectory, plan
 
 #: the |u| the minimum-time plan uses (the simulator's normalised plan; the daemon's u_plan_v)
 PLAN_U_V = 1.0
+#: a run that settles later than this many t_f is late (the project's settle target)
+LATE_RATIO = 1.05
 #: NMC of the paper, (k_P, k_D) = (2000 V/m, 40 V·s/m) on H1 + H2 = 1/5 + 1/50: ω ≈ 95 rad/s, ζ ≈ 0.96
 PAPER_NMC = NmcGains(enabled=True)
 PAPER_NMC_INERTIA = 1.0 / 5.0 + 1.0 / 50.0
-#: the fine stage gets a perturbation observer when its friction (at the top of the uncertainty)
-#: would hold it this fraction of the settle band away under the fine PD alone
-FINE_PO_BAND_FRACTION = 0.2
 
 
 class CandidateSource(enum.Enum):
@@ -96,7 +100,7 @@ class Uncertainty:
 class SweepSize:
     """How large the Monte-Carlo sweep is."""
 
-    candidates: int = 4  #: rule candidates swept (those meeting the margins, highest bandwidth first)
+    candidates: int = 3  #: rule candidates swept (those meeting the margins, highest bandwidth first)
     random_perturbations: int = 4  #: random plants besides the nominal one and the 8 corners
     seeds: int = 8  #: noise seeds per plant
     corners: bool = True  #: include the 8 corners of the uncertainty box
@@ -251,17 +255,12 @@ def _corner_radius(p: TuneProblem, cg: ControllerGains, fg: FineStageGains | Non
 
 
 def fine_base(p: TuneProblem) -> FineStageGains:
-    """The fine law's settings the rule does not choose: u_max, and a perturbation observer when the
-    fine stage's friction (at the top of the uncertainty) would otherwise hold it off target."""
-    f = p.fine
-    comp = FineCompensation.NONE
-    if f is not None:
-        fr = max(f.coulomb_pos_v, f.coulomb_neg_v) * (1.0 + p.uncertainty.friction_fraction)
-        # the fine PD's stiffness at the top of the rule's grid, K_P2 = ω²/b2
-        om = _grid(p.period_s)[0]
-        if fr > 0.0 and fr / (om * om / f.b) > FINE_PO_BAND_FRACTION * p.settle_band_m:
-            comp = FineCompensation.PO
-    return FineStageGains(u_max_v=p.u_max_v, compensation=comp)
+    """The fine law's settings the rule does not choose: u_max, and no observer of its own (the
+    paper's fine PD). Measured on H, c, friction ×4 of the paper's dual stage (0.4 V of friction on
+    both stages, one period): a fine perturbation observer turns the fine stage's stiction into a
+    hunting limit cycle (1.16–1.35 t_f over 8 seeds); the plain PD settles at 0.998 t_f on every seed,
+    the coarse stage's RPC removing the end point's offset."""
+    return FineStageGains(u_max_v=p.u_max_v, compensation=FineCompensation.NONE)
 
 
 def candidates(p: TuneProblem, count: int = 4, *, rejected_shown: int = 3) -> list[Candidate]:
@@ -316,11 +315,32 @@ def candidates(p: TuneProblem, count: int = 4, *, rejected_shown: int = 3) -> li
         kept += 1
         if kept >= count:
             break
+    if out and p.fine is not None:
+        out[1:1] = _dual_variants(p, out[0])
     if not out:
         raise ValueError(f"no bandwidth of the rule's grid meets the margins (PM ≥ 20°, GM ≥ 4 dB) for a = "
                          f"{p.coarse.a:g}, b = {p.coarse.b:g}, {p.timing.describe(p.period_s)}")
     shown = rejected[-rejected_shown:] if rejected_shown > 0 else []
     return [dataclasses.replace(c, index=i) for i, c in enumerate([*shown, *out])]
+
+
+def _dual_variants(p: TuneProblem, top: Candidate) -> list[Candidate]:
+    """The rule's dual-stage choice with a fine perturbation observer, and with NMC off: which one
+    settles best depends on the stages' friction (a fine observer turns 0.4 V of fine stiction into
+    hunting; on ×3 H, ×0.4 c, 0.2 V it removes a late seed), so the sweep decides. Those that meet the
+    margins, at the same bandwidth (after the rule's own, which wins a tie)."""
+    assert top.fine_gains is not None
+    out = []
+    for label, fg, nmc in ((f"{top.label}; fine PO", dataclasses.replace(top.fine_gains,
+                                                                         compensation=FineCompensation.PO), top.nmc),
+                           (f"{top.label}; NMC off", top.fine_gains, dataclasses.replace(top.nmc, enabled=False))):
+        if fg == top.fine_gains and nmc == top.nmc:
+            continue
+        an = _analyse(p, top.coarse_gains, fg, nmc)
+        if _acceptable(an):
+            out.append(dataclasses.replace(top, label=label, fine_gains=fg, nmc=nmc, analysis=an,
+                                           corner_radius=_corner_radius(p, top.coarse_gains, fg, nmc)))
+    return out
 
 
 def given_candidate(p: TuneProblem, index: int, label: str, gains: ControllerGains,
@@ -476,12 +496,13 @@ class SettleSummary:
     unsettled: int
     worst_settle_s: float | None  #: over the runs that settled
     worst_perturbation: int | None  #: the first never-settled run's plant, else the worst settle's
+    late: int = 0  #: runs that settle after LATE_RATIO·t_f or never
 
 
 def _summary(rs: Sequence[ChunkResult]) -> SettleSummary:
     worst: float | None = None
     where: int | None = None
-    unsettled = 0
+    unsettled = late = 0
     first_unsettled: int | None = None
     for r in rs:
         for s in r.settle_time_s:
@@ -491,8 +512,10 @@ def _summary(rs: Sequence[ChunkResult]) -> SettleSummary:
                     first_unsettled = r.perturbation
             elif worst is None or s > worst:
                 worst, where = s, r.perturbation
+            if s is None or s > LATE_RATIO * r.t_f:
+                late += 1
     return SettleSummary(sum(len(r.seeds) for r in rs), unsettled, worst,
-                         first_unsettled if unsettled else where)
+                         first_unsettled if unsettled else where, late)
 
 
 @dataclass(frozen=True)
@@ -517,9 +540,11 @@ class CandidateScore:
         return None if w is None else w / self.t_f
 
     @property
-    def key(self) -> tuple[int, float]:
-        w = self.feasible.worst_settle_s
-        return (self.feasible.unsettled, math.inf if w is None else w)
+    def key(self) -> tuple[int, int, int, float]:
+        """What the choice minimises: late runs on the identified plant (what the rig is), late runs
+        on the plants that can follow the plan, runs that never settle there, their worst settle."""
+        f = self.feasible
+        return (self.nominal.late, f.late, f.unsettled, math.inf if f.worst_settle_s is None else f.worst_settle_s)
 
 
 def score(cand: int, results: Sequence[ChunkResult]) -> CandidateScore:
@@ -544,9 +569,10 @@ class Choice:
 
 
 def choose(cands: Sequence[Candidate], results: Sequence[ChunkResult], tolerance: float = 0.005) -> Choice:
-    """The highest-bandwidth rule candidate whose sweep is as good as the best one's on the plants
-    that can follow the plan: the fewest unsettled runs, and a worst settle within
-    ``tolerance``·t_f of the best worst settle."""
+    """The highest-bandwidth rule candidate whose sweep is as good as the best one's
+    (:attr:`CandidateScore.key`): as few late runs on the identified plant and on the plants that can
+    follow the plan, as few that never settle, and a worst settle within ``tolerance``·t_f of the
+    best one's."""
     swept = sorted({r.candidate for r in results})
     scores = {c: score(c, results) for c in swept}
     rule = [c for c in cands if c.source is CandidateSource.RULE and c.index in scores]
@@ -556,7 +582,7 @@ def choose(cands: Sequence[Candidate], results: Sequence[ChunkResult], tolerance
     for c in rule:  # in the rule's order: highest bandwidth first
         s = scores[c.index]
         f, bf = s.feasible, best.feasible
-        if f.unsettled == bf.unsettled and (
+        if s.key[:3] == best.key[:3] and (
                 bf.worst_settle_s is None or
                 (f.worst_settle_s is not None and f.worst_settle_s <= bf.worst_settle_s + tolerance * s.t_f)):
             return Choice(c.index, scores, tolerance)
