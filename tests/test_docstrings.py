@@ -21,7 +21,6 @@ EXCLUDED: set[str] = {
     "rmtc_hil/app/identify.py",
     "rmtc_hil/app/report.py",
     "rmtc_hil/app/reproduce.py",
-    "rmtc_hil/app/tune.py",
 }
 
 
@@ -78,9 +77,9 @@ def test_scope_is_not_empty() -> None:
     assert telemetry
     for rel in [*telemetry, "rmtc_hil/app/daemon.py", "rmtc_hil/app/simulate.py"]:
         assert rel in files, rel
-    # the rest of EXCLUDED is still left out (app/tune.py may not exist yet: it is excluded all the same)
-    remaining = {"rmtc_hil/app/identify.py", "rmtc_hil/app/report.py", "rmtc_hil/app/reproduce.py",
-                 "rmtc_hil/app/tune.py"}
+    # the rest of EXCLUDED is still left out (app/tune.py is done: scanned)
+    assert "rmtc_hil/app/tune.py" in files
+    remaining = {"rmtc_hil/app/identify.py", "rmtc_hil/app/report.py", "rmtc_hil/app/reproduce.py"}
     assert remaining == EXCLUDED
     for rel in remaining:
         assert rel not in files, rel

@@ -23,17 +23,18 @@ import concurrent.futures
 import dataclasses
 import datetime
 import enum
+import logging
 import math
 import os
 import signal
-import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from rmtc_hil.app.output import info, print_json
+from rmtc_hil.app import progress
+from rmtc_hil.app.output import print_json
 from rmtc_hil.config.loader import build, read_yaml
 from rmtc_hil.core import tuning as tu
 from rmtc_hil.core.analysis import LoopAnalysis, Margins
@@ -43,6 +44,8 @@ from rmtc_hil.core.identify import STAGE_NAMES, IdentifiedStage
 from rmtc_hil.core.plant import StageParams
 from rmtc_hil.core.timing import DriveTiming, TimingPreset, preset
 from rmtc_hil.errors import ConfigError, RmtcError, UsageError
+
+log = logging.getLogger(__name__)
 
 HEADER = "# rmtc-hil tune"  #: the first line of every file tune writes (how a previous output is known)
 OUT_FILES = ("daemon.yaml", "simulate.yaml", "tune.png")
@@ -64,6 +67,7 @@ class Family(enum.Enum):
 
     @property
     def timing(self) -> TimingPreset:
+        """The family's real timing preset (cia402-sync, odrive-async)."""
         return TimingPreset.CIA402_SYNC if self is Family.CIA402 else TimingPreset.ODRIVE_ASYNC
 
 
@@ -312,10 +316,12 @@ def _timing_keys(tm: DriveTiming) -> dict[str, Any]:
 
 
 def analysis_json(an: LoopAnalysis) -> dict[str, Any]:
+    """A loop's poles and margins as JSON (:meth:`LoopAnalysis.as_dict`)."""
     return an.as_dict()
 
 
 def candidate_json(p: tu.TuneProblem, c: tu.Candidate, s: tu.CandidateScore | None) -> dict[str, Any]:
+    """One candidate for ``--json``: its gains, poles and margins, and its sweep when it was swept."""
     out: dict[str, Any] = {
         "index": c.index, "label": c.label, "source": c.source.value, "margins_ok": c.margins_ok,
         "omega_rad_s": c.omega_rad_s, "gains": _gains(c.coarse_gains), "analysis": analysis_json(c.analysis),
@@ -404,7 +410,10 @@ def daemon_config(p: tu.TuneProblem, c: tu.Candidate, plant: PlantFile, family: 
         control["fine"] = {"nominal": {"a": p.fine.a, "b": p.fine.b}, "gains": _gains(c.fine_gains),
                            "range_m": p.fine_range_m}
         control["nmc"] = _plain(c.nmc)
-    safety: dict[str, Any] = {"coarse": {"min_position_m": -lim, "max_position_m": lim, "u_max_v": p.u_max_v}}
+    # an overspeed trip well above the plan's peak speed and the encoder noise's apparent speed
+    v_trip = round(max(2.0 * abs(p.trajectory().v_s), 50.0 * p.noise_std_m / p.period_s), 6)
+    safety: dict[str, Any] = {"coarse": {"min_position_m": -lim, "max_position_m": lim, "u_max_v": p.u_max_v,
+                                         "max_velocity_mps": v_trip}}
     if dual:
         safety["fine"] = {"range_m": p.fine_range_m, "u_max_v": p.u_max_v}
     safety["following_error_m"] = 0.005
@@ -430,6 +439,7 @@ def daemon_config(p: tu.TuneProblem, c: tu.Candidate, plant: PlantFile, family: 
 
 
 def simulate_config(p: tu.TuneProblem, c: tu.Candidate, seeds: int) -> dict[str, Any]:
+    """The ``simulate`` config: the representative move on the identified plant with ``c``'s gains."""
     settings = {"period_s": p.period_s, "duration_s": p.duration_s, "settle_band_m": p.settle_band_m,
                 **_timing_keys(p.timing)}
     sensor = {"noise_std_m": p.noise_std_m}
@@ -519,6 +529,7 @@ def figure(p: tu.TuneProblem, c: tu.Candidate, title: str) -> Any:
 
 def write_outputs(out: Path, p: tu.TuneProblem, c: tu.Candidate, s: tu.CandidateScore, plant: PlantFile,
                   family: Family, seeds: int) -> list[Path]:
+    """Write DIR/daemon.yaml, DIR/simulate.yaml and DIR/tune.png (``out`` already checked); their paths."""
     from rmtc_hil.app.plots import save
 
     worst = _ratio(s.feasible.worst_settle_s, s.t_f) if not s.feasible.unsettled else "never (some runs)"
@@ -543,23 +554,6 @@ def write_outputs(out: Path, p: tu.TuneProblem, c: tu.Candidate, s: tu.Candidate
 # --------------------------------------------------------------------------- the command
 
 
-def _progress(enabled: bool) -> Callable[[int, int], None]:
-    last = [-1]
-
-    def show(done: int, total: int) -> None:
-        if not enabled:
-            return
-        pct = 100 * done // total
-        if pct != last[0]:
-            last[0] = pct
-            sys.stderr.write(f"\rtune: sweep {done}/{total} chunks ({pct}%)")
-            if done == total:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-
-    return show
-
-
 def tune(args: argparse.Namespace) -> dict[str, Any]:
     """Everything ``run`` prints or writes, as one result (also for tests)."""
     plant = read_plant(args.plant)
@@ -581,7 +575,7 @@ def _tune(args: argparse.Namespace, plant: PlantFile, p: tu.TuneProblem, out: Pa
           client: Any) -> dict[str, Any]:
     quiet = args.json
     if not quiet:
-        info(f"tune: {'dual' if p.dual else 'single'} stage, {p.kind.value}, {p.timing.describe(p.period_s)}, "
+        log.info(f"{'dual' if p.dual else 'single'} stage, {p.kind.value}, {p.timing.describe(p.period_s)}, "
              f"σ = {p.noise_std_m * 1e6:.3g} µm, uncertainty ±{p.uncertainty.ab_fraction:.0%} a, b, "
              f"±{p.uncertainty.friction_fraction:.0%} friction")
     try:
@@ -599,10 +593,13 @@ def _tune(args: argparse.Namespace, plant: PlantFile, p: tu.TuneProblem, out: Pa
         "this process" if args.jobs == 1 else f"a pool of {workers} processes")
     if not quiet:
         n_rule = sum(c.margins_ok and c.source is tu.CandidateSource.RULE for c in cands)
-        info(f"tune: {n_rule} candidates meet the margins; sweeping {len(chunks)} chunks "
+        log.info(f"{n_rule} candidates meet the margins; sweeping {len(chunks)} chunks "
              f"({len({ch.perturbation for ch in chunks})} plants × {size.seeds} seeds each) on {where}")
-    results = run_chunks(chunks, jobs=args.jobs, scheduler=client,
-                         progress=_progress(not quiet and sys.stderr.isatty()))
+    with progress.bar("tune: sweep", total=len(chunks), unit="chunk", show=not quiet) as b:
+        def tick(done: int, total: int) -> None:
+            progress.set_to(b, done)
+
+        results = run_chunks(chunks, jobs=args.jobs, scheduler=client, progress=tick)
     choice = tu.choose(cands, results)
     chosen = next(c for c in cands if c.index == choice.chosen)
     score = choice.scores[choice.chosen]
@@ -615,6 +612,7 @@ def _tune(args: argparse.Namespace, plant: PlantFile, p: tu.TuneProblem, out: Pa
 
 
 def result_json(res: Mapping[str, Any], seed: int) -> dict[str, Any]:
+    """The ``--json`` object: the problem, the chosen candidate and every candidate with its sweep."""
     p: tu.TuneProblem = res["problem"]
     choice: tu.Choice = res["choice"]
     chosen: tu.Candidate = res["chosen"]
@@ -639,6 +637,8 @@ def result_json(res: Mapping[str, Any], seed: int) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``rmtc-hil tune``: the table (or ``--json``) on stdout, the files with ``--out``; exit 0, or a
+    one-line error (exit 2) for a bad plant file, option or output directory."""
     try:
         res = tune(args)
     except RmtcError:
