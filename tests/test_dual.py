@@ -74,8 +74,10 @@ def dual_stats() -> dict[str, object]:
 
 
 def test_dual_stage_bar(dual_stats: dict[str, object]) -> None:
-    """Case 3, 20 seeds: the end point settles within 3 % of t_f (mean over seeds), clearly faster
-    than the coarse stage alone; NMC cuts the fine stage's peak stroke by ≥ 20 % and never hits ±R."""
+    """Case 3, 20 seeds: without NMC the end point settles within 3 % of t_f on every seed, clearly faster
+    than the coarse stage alone; with NMC within 3 % on the mean but not on every seed (the worst seed is
+    1.053·t_f: NMC costs up to ≈ 5 % of t_f, which the report shows as a target not met); NMC cuts the fine
+    stage's peak stroke by ≥ 20 % and never hits ±R."""
     coarse = dual_stats["coarse_alone"]
     dual = dual_stats["dual"]
     nmc = dual_stats["dual_nmc"]
@@ -86,6 +88,8 @@ def test_dual_stage_bar(dual_stats: dict[str, object]) -> None:
         assert s["fine_limit_hits"].max == 0  # type: ignore[index]
         assert s["fine_stroke_max_m"].max < R  # type: ignore[index]
     assert dual["settle_time_s"].max <= 1.03 * T_F  # type: ignore[index]
+    worst_nmc = nmc["settle_time_s"].max / T_F  # type: ignore[index]
+    assert worst_nmc == pytest.approx(1.053, abs=0.01)  # the worst seed, not the mean: 1.053·t_f measured
     assert coarse["settle_time_s"].mean > dual["settle_time_s"].mean + 0.1 * T_F  # type: ignore[index]
     cut = 1.0 - nmc["fine_stroke_max_m"].mean / dual["fine_stroke_max_m"].mean  # type: ignore[index]
     assert cut >= 0.20

@@ -2,27 +2,35 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from rmtc_hil.app.report import (
     FIGURES,
+    CasesData,
     Check,
+    DualData,
     SmoothReference,
     TrackingSetup,
+    cases_data,
+    checks,
+    dual_data,
     mtt_data,
+    paper_law_error_scale_m,
     render_markdown,
     track_reference,
 )
 from rmtc_hil.cli import main
 from rmtc_hil.core.controllers import ControllerGains, ControllerKind
 from rmtc_hil.core.plant import StageParams
-from rmtc_hil.core.sim import Disturbance, Sensor
+from rmtc_hil.core.sim import Disturbance, SeedStats, Sensor
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -227,3 +235,139 @@ def test_failed_check_is_visible_in_the_report() -> None:
     rep.checks = [*rep.checks[:-1], Check("forced", "for the test", False, "the mean")]
     text = render_markdown(rep)
     assert "| forced | for the test | the mean | **NO** |" in text
+
+
+# --------------------------------------------------------------------------- the verdicts follow the numbers
+
+VERDICT_SEEDS = (0, 1)
+
+
+@pytest.fixture(scope="module")
+def verdict_data() -> tuple[CasesData, DualData]:
+    return cases_data(VERDICT_SEEDS), dual_data(VERDICT_SEEDS)
+
+
+def _bump(s: SeedStats, key: str, **fields: Any) -> SeedStats:
+    """``s`` with the Stat under ``key`` changed: the same runs, other numbers."""
+    stats = dict(s.stats)
+    stats[key] = dataclasses.replace(stats[key], **fields)
+    return dataclasses.replace(s, stats=stats)
+
+
+def _rejudge(cases: CasesData, dual: DualData) -> list[bool]:
+    """The 15 targets of section 5, judged here from the statistics with the thresholds the claims state
+    (written independently of report.checks): rmtc-ff cases 1–4, the paper's law 1–4, PTOS 1–4, dual, NMC,
+    stroke."""
+    K = ControllerKind
+    st = cases.stats
+    out: list[bool] = []
+
+    def worst(s: SeedStats) -> float | None:
+        x = s["settle_time_s"]
+        return x.max if x.count == len(s.seeds) else None
+
+    for c in (1, 2, 3, 4):
+        s = st[(c, K.RMTC_FF)]
+        w = worst(s)
+        out.append(w is not None and w <= (1.04 if c == 4 else 1.02) * s["t_f"].mean
+                   and s["rms_tracking_error_m"].max <= 10e-6)
+    for c in (1, 2, 3, 4):
+        s = st[(c, K.RMTC)]
+        scale = paper_law_error_scale_m(s)
+        assert scale == pytest.approx(1.0 / 8100)  # 123.5 µm: |u_d| = 1 V, K_P = 8100 V/m
+        rms, ov = s["rms_tracking_error_m"], s["overshoot_m"]
+        out.append(0.85 * scale <= rms.min and rms.max <= 1.15 * scale and 0.85 * scale <= ov.min
+                   and ov.max <= 1.15 * scale and s["final_error_m"].mean <= 5e-6)
+    for c in (1, 2, 3, 4):
+        p = st[(c, K.PTOS)]["settle_time_s"]
+        if c in (3, 4):
+            out.append(p.count == 0)
+        else:
+            w = worst(st[(c, K.RMTC_FF)])
+            out.append(w is not None and (p.count == 0 or p.min > w + 0.1 * st[(c, K.RMTC_FF)]["t_f"].mean))
+    tf = dual.no_nmc["t_f"].mean
+    w = worst(dual.no_nmc)
+    alone = dual.coarse_alone["settle_time_s"]
+    out.append(w is not None and w <= 1.03 * tf and alone.min is not None and w < alone.min)
+    w = worst(dual.nmc)
+    out.append(w is not None and w <= 1.03 * tf)  # the worst seed, as without NMC: not the mean
+    a = dual.no_nmc["fine_stroke_max_m"]
+    b = dual.nmc["fine_stroke_max_m"]
+    out.append(1 - b.max / a.max >= 0.2 and 1 - b.mean / a.mean >= 0.2
+               and dual.nmc["fine_limit_hits"].max == 0)
+    return out
+
+
+def test_verdicts_are_the_numbers_judged(verdict_data: tuple[CasesData, DualData]) -> None:
+    """Each 'met' is the claim's threshold applied to this run's statistics (not the count or keys of
+    the list: forcing every verdict to 'met' must fail here)."""
+    cases, dual = verdict_data
+    got = checks(cases, dual)
+    assert len(got) == 15
+    assert [c.ok for c in got] == _rejudge(cases, dual)
+
+
+def _perturbations(cases: CasesData, dual: DualData) -> list[tuple[int, str, CasesData, DualData]]:
+    """(index of the check that must fail, what, cases, dual): one bad number each."""
+    K = ControllerKind
+    st = cases.stats
+    tf = st[(1, K.RMTC_FF)]["t_f"].mean
+    out: list[tuple[int, str, CasesData, DualData]] = []
+
+    def with_case(key: tuple[int, ControllerKind], new: SeedStats) -> CasesData:
+        return dataclasses.replace(cases, stats={**st, key: new})
+
+    for i, c in enumerate((1, 2, 3, 4)):
+        s = st[(c, K.RMTC_FF)]
+        lim = 1.04 if c == 4 else 1.02
+        out.append((i, f"rmtc-ff case {c} worst settle past {lim}·t_f",
+                    with_case((c, K.RMTC_FF), _bump(s, "settle_time_s", max=(lim + 0.005) * tf)), dual))
+        out.append((i, f"rmtc-ff case {c} worst RMS 11 µm", with_case((c, K.RMTC_FF),
+                    _bump(s, "rms_tracking_error_m", max=11e-6)), dual))
+    for i, c in enumerate((1, 2, 3, 4), start=4):
+        s = st[(c, K.RMTC)]
+        # "tens of µm" passed the old check (> 20 µm on the mean); u_d/K_P is 123.5 µm
+        out.append((i, f"paper's law case {c} RMS 40 µm", with_case((c, K.RMTC), _bump(
+            s, "rms_tracking_error_m", min=40e-6, mean=40e-6, max=40e-6)), dual))
+        out.append((i, f"paper's law case {c} one seed's overshoot 150 µm",
+                    with_case((c, K.RMTC), _bump(s, "overshoot_m", max=150e-6)), dual))
+        out.append((i, f"paper's law case {c} mean final error 6 µm",
+                    with_case((c, K.RMTC), _bump(s, "final_error_m", mean=6e-6)), dual))
+    for i, c in enumerate((1, 2), start=8):
+        s = st[(c, K.PTOS)]
+        w = st[(c, K.RMTC_FF)]["settle_time_s"].max
+        out.append((i, f"ptos case {c} settles only 0.05·t_f after rmtc-ff", with_case((c, K.PTOS), _bump(
+            s, "settle_time_s", min=w + 0.05 * tf, mean=w + 0.05 * tf, max=w + 0.05 * tf, count=len(s.seeds))),
+            dual))
+    for i, c in enumerate((3, 4), start=10):
+        s = st[(c, K.PTOS)]
+        out.append((i, f"ptos case {c} settles in one run", with_case((c, K.PTOS), _bump(
+            s, "settle_time_s", min=0.4, mean=0.4, max=0.4, count=1)), dual))
+    d = dual
+    out.append((12, "dual worst settle 1.04·t_f", cases, dataclasses.replace(
+        d, no_nmc=_bump(d.no_nmc, "settle_time_s", max=1.04 * tf))))
+    out.append((12, "coarse alone as fast as the dual", cases, dataclasses.replace(
+        d, coarse_alone=_bump(d.coarse_alone, "settle_time_s", min=0.9 * tf))))
+    nmc = d.nmc["settle_time_s"]
+    out.append((13, "NMC: mean within 3 %, one seed at 1.04·t_f", cases, dataclasses.replace(
+        d, nmc=_bump(d.nmc, "settle_time_s", mean=min(nmc.mean, 1.01 * tf), max=1.04 * tf))))
+    a = d.no_nmc["fine_stroke_max_m"].max
+    out.append((14, "NMC cuts the peak stroke by 10 % only", cases, dataclasses.replace(
+        d, nmc=_bump(d.nmc, "fine_stroke_max_m", max=0.9 * a))))
+    out.append((14, "NMC hits ±R once", cases, dataclasses.replace(
+        d, nmc=_bump(d.nmc, "fine_limit_hits", max=1.0))))
+    return out
+
+
+def test_each_verdict_turns_on_its_own_number(verdict_data: tuple[CasesData, DualData]) -> None:
+    """One number made bad at a time: exactly its check turns to NOT met, the others keep this run's
+    verdict, and the report shows **NO** in that row."""
+    cases, dual = verdict_data
+    base = [c.ok for c in checks(cases, dual)]
+    perturbations = _perturbations(cases, dual)
+    assert {i for i, *_ in perturbations} == set(range(15))  # every check is exercised
+    for i, what, c2, d2 in perturbations:
+        got = checks(c2, d2)
+        expect = [*base[:i], False, *base[i + 1:]]
+        assert [c.ok for c in got] == expect, what
+        assert [c.ok for c in got] == _rejudge(c2, d2), what

@@ -146,11 +146,23 @@ def test_bar_rmtc_ff(paper_stats: dict, case: int) -> None:
     assert s["rms_tracking_error_m"].max <= 10 * UM
 
 
+#: the paper's law has no feed-forward: the PD produces the MTT's whole input |u_d| = 1 V from the error,
+#: e ≈ u_d/K_P with the paper's K_P = 90² V/m: 123.5 µm (docs/paper-notes.md)
+PAPER_LAW_SCALE_M = 1.0 / 90.0**2
+
+
 @pytest.mark.parametrize("case", [1, 2, 3, 4])
 def test_bar_rmtc_paper_law(paper_stats: dict, case: int) -> None:
+    """Every seed's RMS tracking error and overshoot within ±15 % of u_d/K_P (measured over 20 seeds and
+    the four cases: RMS 112.6–116.5 µm = 0.91–0.94 of it, overshoot 113.7–129.4 µm = 0.92–1.05), the seed
+    spread of each well below the band (std ≤ 0.6 µm and ≤ 2.7 µm); the end point within 5 µm on the mean."""
     s = paper_stats[("rmtc", case)]
-    assert s["rms_tracking_error_m"].mean > 20 * UM  # tens of µm (≈ u_d/K_P during the move)
-    assert s["overshoot_m"].mean > 10 * UM
+    lo, hi = 0.85 * PAPER_LAW_SCALE_M, 1.15 * PAPER_LAW_SCALE_M
+    for key in ("rms_tracking_error_m", "overshoot_m"):
+        st = s[key]
+        assert lo <= st.min and st.max <= hi, (key, st)
+        assert st.std < 0.03 * PAPER_LAW_SCALE_M, (key, st)  # the noise moves it by a few µm, not tens
+    assert s["rms_tracking_error_m"].mean == pytest.approx(0.925 * PAPER_LAW_SCALE_M, rel=0.03)
     assert s["final_error_m"].mean <= 5 * UM
 
 

@@ -362,6 +362,21 @@ class Check:
     basis: str = "every seed"  #: what the verdict is judged on
 
 
+#: the MTT's input: |u_d| = 1 (the normalised law, (9)–(16)) on both arcs, so its RMS over the move is 1 V too
+MTT_INPUT_V = 1.0
+#: the paper's law (no feed-forward) tracks with e ≈ u_d/K_P; the check's band around that scale. Measured over
+#: 20 seeds, cases 1–4: RMS 0.91–0.94 and overshoot 0.92–1.05 of it
+PAPER_LAW_BAND = 0.15
+
+
+def paper_law_error_scale_m(s: SeedStats) -> float:
+    """u_d/K_P: the error with which the PD alone produces the MTT's whole input (the paper's law has no
+    feed-forward; docs/paper-notes.md), from the run's own gains."""
+    sc = s.results[0].scenario
+    assert isinstance(sc, SingleStageScenario)
+    return MTT_INPUT_V / sc.gains.k_p
+
+
 def _settle_max(s: SeedStats) -> float | None:
     st = s["settle_time_s"]
     return None if st.count < len(s.seeds) else st.max
@@ -386,11 +401,15 @@ def checks(cases: CasesData, dual: DualData) -> list[Check]:
     for c in CASES:
         s = cases.stats[(c, K.RMTC)]
         rms, ov, fe = s["rms_tracking_error_m"], s["overshoot_m"], s["final_error_m"]
-        ok = rms.mean > 20e-6 and ov.mean > 10e-6 and fe.mean <= 5e-6
-        out.append(Check(f"rmtc (paper's law), {CASE_LABELS[c]}: tens of µm tracking error and an overshoot, "
+        scale = paper_law_error_scale_m(s)
+        lo, hi = (1.0 - PAPER_LAW_BAND) * scale, (1.0 + PAPER_LAW_BAND) * scale
+        ok = (lo <= rms.min and rms.max <= hi and lo <= ov.min and ov.max <= hi and fe.mean <= 5e-6)
+        out.append(Check(f"rmtc (paper's law), {CASE_LABELS[c]}: RMS tracking error and overshoot within "
+                         f"±{PAPER_LAW_BAND * 100:.0f}% of u_d/K_P = {scale * um:.1f} µm (no feed-forward), "
                          "final error ≤ 5 µm",
-                         f"RMS {rms.mean * um:.1f} µm, overshoot {ov.mean * um:.1f} µm, final error "
-                         f"{fe.mean * um:.2f} µm (worst seed {fe.max * um:.2f} µm)", ok, "mean over seeds"))
+                         f"RMS {rms.min * um:.1f}–{rms.max * um:.1f} µm, overshoot {ov.min * um:.1f}–"
+                         f"{ov.max * um:.1f} µm (every seed); final error {fe.mean * um:.2f} µm (mean; worst seed "
+                         f"{fe.max * um:.2f} µm)", ok, "every seed (RMS, overshoot); mean over seeds (final error)"))
     for c in CASES:
         p = cases.stats[(c, K.PTOS)]
         f = cases.stats[(c, K.RMTC_FF)]
@@ -418,10 +437,12 @@ def checks(cases: CasesData, dual: DualData) -> list[Check]:
                      + "; coarse alone: " + (f"fastest {alone.min:.4f} s" if alone.min is not None else "never"),
                      ok, every))
     st = dual.nmc["settle_time_s"]
-    ok = st.count == len(dual.nmc.seeds) and st.mean is not None and st.mean <= 1.03 * tf
+    worst_nmc = _settle_max(dual.nmc)
+    ok = worst_nmc is not None and worst_nmc <= 1.03 * tf
     out.append(Check("dual stage case 3 with NMC (Fig. 11(b)): the end point settles as without NMC, within 3% of t_f",
-                     "never settles in some run" if st.mean is None or st.max is None else
-                     f"{st.mean / tf:.3f}·t_f (worst seed {st.max / tf:.3f}·t_f)", ok, "mean over seeds"))
+                     "never settles in some run" if worst_nmc is None or st.mean is None else
+                     f"worst {worst_nmc:.4f} s = {worst_nmc / tf:.3f}·t_f (mean over seeds {st.mean / tf:.3f}·t_f)",
+                     ok, every))
     cut = dual.stroke_cut
     mean_cut = 1.0 - dual.nmc["fine_stroke_max_m"].mean / dual.no_nmc["fine_stroke_max_m"].mean
     hits = dual.nmc["fine_limit_hits"].max
