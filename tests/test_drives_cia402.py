@@ -205,11 +205,55 @@ def test_emcy_mid_operation_latches_fault_and_zero_torque(rig: Rig) -> None:
     assert rig.drive.read().fault
 
 
+def _tpdo_enabled_again(rig: Rig, frames: int = 5) -> None:
+    """TPDO1 frames saying OPERATION_ENABLED with no fault bit, as a drive that resets its own fault (or a
+    glitch) would send them after a fault: the latch must outlive them."""
+    sw = co.statusword_for_state(co.Cia402State.OPERATION_ENABLED)
+    assert sw & co.SW_FAULT == 0 and co.state_from_statusword(sw) is co.Cia402State.OPERATION_ENABLED
+    seq = rig.drive.read().sequence
+    for _ in range(frames):
+        rig.peer.send(can.Message(arbitration_id=0x183, data=co.encode_tpdo1(sw, 131072), is_extended_id=False))
+    deadline = time.monotonic() + 2
+    while rig.drive.read().sequence < seq + frames and time.monotonic() < deadline:
+        rig.transport.poll()
+    assert rig.drive.read().sequence == seq + frames  # the drive did read them
+    assert rig.drive.statusword == sw
+
+
+def _assert_still_latched(rig: Rig, reason: str) -> None:
+    assert rig.drive.state is DriveState.FAULT
+    assert reason in (rig.drive.fault_reason or ""), rig.drive.fault_reason
+    assert rig.drive.read().fault
+    n0 = len(rig.node.rpdos)
+    rig.drive.write(5.0, 0)  # the law asks for torque: the drive holds the power stage off, zero torque
+    assert _last_rpdo(rig, n0 + 1) == (int(co.Controlword.DISABLE_VOLTAGE), 0)
+    assert rig.drive.command_permille == 0
+
+
 def test_statusword_fault_bit_latches(rig: Rig) -> None:
     _enabled(rig)
     rig.node.state = co.Cia402State.FAULT
     _cycle(rig, 0.0)
     assert rig.drive.state is DriveState.FAULT and "statusword fault bit" in (rig.drive.fault_reason or "")
+    reason = rig.drive.fault_reason
+    # the status word comes back OPERATION_ENABLED, fault bit clear: still FAULT, same reason, zero torque
+    _tpdo_enabled_again(rig)
+    _assert_still_latched(rig, "statusword fault bit")
+    assert rig.drive.fault_reason == reason
+    # only clear_fault() (the operator's decision) ends it
+    rig.drive.clear_fault(2.0)
+    assert rig.drive.state is DriveState.DISABLED and rig.drive.fault_reason is None
+
+
+def test_emcy_latch_outlives_an_enabled_statusword(rig: Rig) -> None:
+    _enabled(rig)
+    _cycle(rig, 1.0)
+    rig.peer.send(can.Message(arbitration_id=0x83, data=co.encode_emcy(0x2310, 0x03), is_extended_id=False))
+    deadline = time.monotonic() + 2
+    while rig.drive.state is not DriveState.FAULT and time.monotonic() < deadline:
+        rig.transport.poll()
+    _tpdo_enabled_again(rig)
+    _assert_still_latched(rig, "EMCY 0x2310 (continuous over-current)")
 
 
 def test_heartbeat_loss_latches_fault(rig: Rig) -> None:
