@@ -6,6 +6,8 @@ import logging
 import os
 import random
 import signal
+import threading
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -21,7 +23,7 @@ from rmtc_hil.edge.loop import (
     SimClock,
     measure_floor,
 )
-from rmtc_hil.edge.rt import configure_from, configure_realtime, demote_current_thread
+from rmtc_hil.edge.rt import RtReport, configure_from, configure_realtime, demote_current_thread
 from rmtc_hil.edge.signals import stop_on_signals
 from rmtc_hil.errors import ConfigError
 
@@ -261,6 +263,83 @@ def test_rt_failures_are_warnings_not_errors(caplog: pytest.LogCaptureFixture) -
     finally:
         os.sched_setaffinity(0, old_aff)
         os.sched_setscheduler(0, old_pol, old_param)
+
+
+def _in_thread(fn: Callable[[], dict[str, object]]) -> dict[str, object]:
+    """Run ``fn`` in a fresh thread (the scheduling policy and affinity are per thread on Linux, so the
+    test process keeps its own) and return what it observed; an exception in it is re-raised here."""
+    out: dict[str, object] = {}
+
+    def body() -> None:
+        try:
+            out.update(fn())
+        except BaseException as exc:  # re-raised in the test's thread
+            out["error"] = exc
+
+    th = threading.Thread(target=body)
+    th.start()
+    th.join(10)
+    assert not th.is_alive()
+    if isinstance(out.get("error"), BaseException):
+        raise out["error"]  # type: ignore[misc]
+    return out
+
+
+def _fifo_permitted() -> bool:
+    def probe() -> dict[str, object]:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except (OSError, AttributeError) as exc:
+            return {"ok": False, "why": str(exc)}
+        return {"ok": True}
+
+    return bool(_in_thread(probe)["ok"])
+
+
+def test_demote_current_thread_restores_sched_other() -> None:
+    """A helper thread started from the RT loop thread inherits SCHED_FIFO and its CPU: demote puts it
+    back on SCHED_OTHER (priority 0) and off the loop's CPU. Observed in a thread of its own."""
+    if not hasattr(os, "SCHED_FIFO") or not _fifo_permitted():
+        pytest.skip("sched_setscheduler(SCHED_FIFO) is not permitted here (needs CAP_SYS_NICE or root)")
+    main_policy = os.sched_getscheduler(0)
+    main_aff = os.sched_getaffinity(0)
+    loop_cpu = max(main_aff)
+
+    def helper() -> dict[str, object]:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))  # as the loop thread's child inherits it
+        os.sched_setaffinity(0, {loop_cpu})
+        before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.sched_getaffinity(0))
+        demote_current_thread(avoid_cpus=(loop_cpu,))
+        after = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.sched_getaffinity(0))
+        return {"before": before, "after": after}
+
+    seen = _in_thread(helper)
+    assert seen["before"] == (os.SCHED_FIFO, 10, {loop_cpu})
+    policy, prio, aff = seen["after"]  # type: ignore[misc]
+    assert (policy, prio) == (os.SCHED_OTHER, 0)
+    every = set(range(os.cpu_count() or 1))
+    assert aff == ((every - {loop_cpu}) or every)  # off the loop's CPU where there is another
+    # the test process itself was never touched
+    assert os.sched_getscheduler(0) == main_policy and os.sched_getaffinity(0) == main_aff
+
+
+def test_configure_realtime_then_demote_in_a_thread() -> None:
+    """configure_realtime really obtains SCHED_FIFO (observed, not only reported), and demote really
+    leaves it: the policy after each call, read back from the kernel."""
+    if not hasattr(os, "SCHED_FIFO") or not _fifo_permitted():
+        pytest.skip("sched_setscheduler(SCHED_FIFO) is not permitted here (needs CAP_SYS_NICE or root)")
+
+    def loop_thread() -> dict[str, object]:
+        rep = configure_realtime(priority=20, cpu=None, lock_memory=False, gil_switch_interval_s=None, quiet=True)
+        rt = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        demote_current_thread()
+        return {"rep": rep, "rt": rt, "after": (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)}
+
+    seen = _in_thread(loop_thread)
+    rep = seen["rep"]
+    assert isinstance(rep, RtReport) and rep.sched_fifo_priority == 20 and rep.warnings == ()
+    assert seen["rt"] == (os.SCHED_FIFO, 20)
+    assert seen["after"] == (os.SCHED_OTHER, 0)
 
 
 def test_demote_current_thread_is_best_effort() -> None:
