@@ -515,6 +515,119 @@ def test_rpdo1_round_trip(cw: int, torque: int) -> None:
     assert c.decode_rpdo1(c.encode_rpdo1(cw, torque)) == (cw, torque)
 
 
+# ---- fuzzing: what decodes re-encodes to the same bytes ---------------------------------------
+# The codec keeps every bit the standard gives a meaning; the bits it drops are exactly those CiA 301
+# calls reserved or don't-care, written out here from the standard (not from the codec): the heartbeat's
+# bit 7 (the node-guarding toggle), an expedited SDO's bit 4 (reserved in an initiate download) and the
+# bytes past its n data bytes, and the whole of an upload request's / download response's bytes 4..7
+# (reserved) with their command byte's low 5 bits. Everything else must come back byte for byte.
+
+#: the kinds that have both a decoder and an encoder (TIME is decoded only: its 6 bytes are passed up raw)
+_ROUND_TRIP_KINDS = (c.FrameKind.NMT, c.FrameKind.SYNC, c.FrameKind.HEARTBEAT, c.FrameKind.EMCY, c.FrameKind.RPDO1,
+                     c.FrameKind.TPDO1, c.FrameKind.SDO_RX, c.FrameKind.SDO_TX)
+_LENGTHS = {c.FrameKind.NMT: (2,), c.FrameKind.SYNC: (0, 1), c.FrameKind.HEARTBEAT: (1,), c.FrameKind.EMCY: (8,),
+            c.FrameKind.RPDO1: (4,), c.FrameKind.TPDO1: (6,), c.FrameKind.SDO_RX: (8,), c.FrameKind.SDO_TX: (8,)}
+#: command bytes worth trying often: every expedited size and the reserved bit, both directions, abort
+_SDO_CMDS = [0x20 | x for x in range(32)] + [0x40 | x for x in range(32)] + [0x60 | x for x in range(32)] + [0x80]
+
+
+@st.composite
+def _frames(draw: st.DrawFn) -> tuple[int, bytes]:
+    kind = draw(st.sampled_from(_ROUND_TRIP_KINDS))
+    n = draw(st.sampled_from(_LENGTHS[kind]))
+    data = bytearray(draw(st.binary(min_size=n, max_size=n)))
+    if kind in (c.FrameKind.SDO_RX, c.FrameKind.SDO_TX) and draw(st.booleans()):
+        data[0] = draw(st.sampled_from(_SDO_CMDS))
+    if kind is c.FrameKind.NMT and draw(st.booleans()):
+        data[0] = draw(st.sampled_from([int(x) for x in c.NmtCommand]))
+        data[1] = draw(st.integers(min_value=0, max_value=127))
+    if kind is c.FrameKind.HEARTBEAT and draw(st.booleans()):
+        data[0] = draw(st.sampled_from([int(x) for x in c.NmtState])) | draw(st.sampled_from([0, 0x80]))
+    if kind in (c.FrameKind.NMT, c.FrameKind.SYNC):
+        cob = c.cob_id(kind)
+    else:
+        cob = c.cob_id(kind, draw(st.integers(min_value=1, max_value=127)))
+    return cob, bytes(data)
+
+
+def _kept(kind: c.FrameKind, data: bytes) -> bytes:
+    """``data`` with the reserved / don't-care bits of CiA 301 cleared (see above)."""
+    if kind is c.FrameKind.HEARTBEAT:
+        return bytes((data[0] & 0x7F,))
+    if kind not in (c.FrameKind.SDO_RX, c.FrameKind.SDO_TX):
+        return data
+    cmd = data[0]
+    if cmd == 0x80:  # abort: index, subindex, abort code, all kept
+        return data
+    carries_data = (cmd >> 5) == (1 if kind is c.FrameKind.SDO_RX else 2)  # download request / upload response
+    if not carries_data:  # upload request / download response: the specifier alone, then address
+        return bytes((cmd & 0xE0,)) + data[1:4] + bytes(4)
+    n = (cmd >> 2) & 0x03  # bytes of the 4 that carry no data
+    return bytes(((cmd & 0xE0) | (cmd & 0x0C) | 0x03,)) + data[1:4] + data[4:8 - n] + bytes(n)
+
+
+def _encode(kind: c.FrameKind, node: int, payload: c.Cia402Payload) -> tuple[int, bytes]:
+    """The frame that carries ``payload``, built with the codec's encoders only."""
+    if kind is c.FrameKind.NMT:
+        command, target = payload  # type: ignore[misc]
+        return c.cob_id(kind), c.encode_nmt(command, target)
+    if kind is c.FrameKind.SYNC:
+        return c.cob_id(kind), c.encode_sync(payload)  # type: ignore[arg-type]
+    cob = c.cob_id(kind, node)
+    if kind is c.FrameKind.HEARTBEAT:
+        return cob, c.encode_heartbeat(payload)  # type: ignore[arg-type]
+    if kind is c.FrameKind.EMCY:
+        assert isinstance(payload, c.Emcy)
+        return cob, c.encode_emcy(payload.error_code, payload.error_register, payload.manufacturer)
+    if kind is c.FrameKind.RPDO1:
+        return cob, c.encode_rpdo1(*payload)  # type: ignore[misc]
+    if kind is c.FrameKind.TPDO1:
+        return cob, c.encode_tpdo1(*payload)  # type: ignore[misc]
+    assert isinstance(payload, c.SdoMessage)
+    m = payload
+    encoders = {
+        c.SdoKind.DOWNLOAD_REQUEST: lambda: c.encode_sdo_download_request(m.index, m.subindex, m.data),
+        c.SdoKind.UPLOAD_REQUEST: lambda: c.encode_sdo_upload_request(m.index, m.subindex),
+        c.SdoKind.DOWNLOAD_RESPONSE: lambda: c.encode_sdo_download_response(m.index, m.subindex),
+        c.SdoKind.UPLOAD_RESPONSE: lambda: c.encode_sdo_upload_response(m.index, m.subindex, m.data),
+        c.SdoKind.ABORT: lambda: c.encode_sdo_abort(m.index, m.subindex, m.abort_code),
+    }
+    both = {c.SdoKind.ABORT}  # the other kinds go one way only
+    one_way = ({c.SdoKind.DOWNLOAD_REQUEST, c.SdoKind.UPLOAD_REQUEST} if kind is c.FrameKind.SDO_RX
+               else {c.SdoKind.DOWNLOAD_RESPONSE, c.SdoKind.UPLOAD_RESPONSE})
+    assert m.kind in both | one_way, (kind, m)
+    return cob, encoders[m.kind]()
+
+
+@settings(max_examples=3000, deadline=None)
+@given(frame=_frames())
+def test_fuzz_decode_then_encode_gives_the_same_bytes(frame: tuple[int, bytes]) -> None:
+    cob, data = frame
+    try:
+        kind, node, payload = c.decode_frame(cob, data)
+    except ProtocolError:
+        return
+    if kind is c.FrameKind.RPDO1 and payload[1] == -32768:  # type: ignore[index]
+        # the one frame that decodes but has no encoding: encode_rpdo1 limits the torque to ±32767 ‰
+        # (symmetric, 0x6072 at most I16_MAX), the decoder takes the whole i16
+        with pytest.raises(ValueRangeError):
+            _encode(kind, node, payload)
+        return
+    assert _encode(kind, node, payload) == (cob, _kept(kind, data))
+    # and the kept form is a fixed point: it decodes to the same payload
+    assert c.decode_frame(cob, _kept(kind, data)) == (kind, node, payload)
+
+
+def test_round_trip_drops_only_the_reserved_bits() -> None:
+    """The cases the fuzzing relies on, spelled out: toggle bit, SDO reserved bit and padding."""
+    assert _encode(*c.decode_frame(0x703, b"\x85")) == (0x703, b"\x05")
+    raw = bytes.fromhex("3f40600001020304")  # download 1 byte (n = 3) + reserved bit 4 set + 3 padding bytes
+    assert c.decode_frame(0x603, raw)[2] == c.SdoMessage(c.SdoKind.DOWNLOAD_REQUEST, 0x6040, 0, b"\x01")
+    assert _encode(*c.decode_frame(0x603, raw)) == (0x603, bytes.fromhex("2f40600001000000"))
+    exact = bytes.fromhex("2b40600034120000")  # a canonical frame comes back byte for byte
+    assert _encode(*c.decode_frame(0x603, exact)) == (0x603, exact)
+
+
 def test_statusword_lookup_equals_standard_masks_for_every_word() -> None:
     # CiA 402 statusword state coding, written out independently of the codec's table
     table = [

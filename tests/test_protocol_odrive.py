@@ -213,6 +213,111 @@ def test_round_trip(node: int, pos: float, vel: float, torque: float) -> None:
         assert o.decode(arb, data) == (node, msg)
 
 
+# ---- fuzzing: what decodes re-encodes to the same bytes ---------------------------------------
+# The bytes each signal occupies, from the vendor's DBCs (drivers/odrive/odrive-cansimple-0.6.10.dbc and
+# -0.5.6.dbc), written here as masks independently of the codec: a bit no signal covers (a frame longer
+# than the message's DLC, the 0.6.x heartbeat's byte 7 and the bits 1..7 of its Trajectory_Done_Flag byte,
+# the 0.5.x heartbeat's flag bytes but bit 0 / bit 7, the upper half of the 0.5.x Get_Encoder_Error and
+# Get_Controller_Error) is not kept; every other bit must come back. One field is kept as a flag, not
+# as a byte: 0.6.x Clear_Errors Identify (0|8 in the DBC; the firmware only tests it against 0) is
+# sent as 1 whatever non-zero value it arrived with.
+
+_FF4, _FF8 = b"\xff" * 4, b"\xff" * 8
+_MASKS: dict[o.OdriveFirmware, dict[o.CommandId, bytes]] = {
+    o.OdriveFirmware.V0_6: {
+        o.CommandId.HEARTBEAT: bytes.fromhex("ffffffffffff0100"),
+        o.CommandId.GET_ERROR: _FF8,
+        o.CommandId.SET_AXIS_STATE: _FF4,
+        o.CommandId.GET_ENCODER_ESTIMATES: _FF8,
+        o.CommandId.SET_CONTROLLER_MODE: _FF8,
+        o.CommandId.SET_INPUT_TORQUE: _FF4,
+        o.CommandId.CLEAR_ERRORS: b"\xff",  # then normalised to 0/1, see above
+        o.CommandId.GET_TORQUES: _FF8,
+        o.CommandId.ESTOP: b"",
+    },
+    o.OdriveFirmware.V0_5: {
+        o.CommandId.HEARTBEAT: bytes.fromhex("ffffffffff010181"),
+        o.CommandId.GET_MOTOR_ERROR: _FF8,  # 64 bits in the firmware (the DBC says 32)
+        o.CommandId.GET_ENCODER_ERROR: _FF4 + bytes(4),
+        o.CommandId.SET_AXIS_STATE: _FF4,
+        o.CommandId.GET_ENCODER_ESTIMATES: _FF8,
+        o.CommandId.SET_CONTROLLER_MODE: _FF8,
+        o.CommandId.SET_INPUT_TORQUE: _FF4,
+        o.CommandId.CLEAR_ERRORS: b"",
+        o.CommandId.GET_CONTROLLER_ERROR: _FF4 + bytes(4),
+        o.CommandId.ESTOP: b"",
+    },
+}
+
+
+def _kept(fw: o.OdriveFirmware, cmd: o.CommandId, data: bytes) -> bytes:
+    mask = _MASKS[fw][cmd]
+    out = bytes(a & m for a, m in zip(data, mask, strict=False))
+    if fw is o.OdriveFirmware.V0_6 and cmd is o.CommandId.CLEAR_ERRORS:
+        out = bytes((1 if out[0] else 0,))
+    return out
+
+
+def test_masks_cover_every_message_of_both_tables() -> None:
+    for fw, spec in o.FIRMWARE.items():
+        assert set(_MASKS[fw]) == set(spec.messages), fw
+        for cmd, m in spec.messages.items():
+            assert len(_MASKS[fw][cmd]) == m.dlc, (fw, cmd)
+
+
+@st.composite
+def _data_frames(draw: st.DrawFn) -> tuple[o.OdriveFirmware, int, bytes]:
+    fw = draw(st.sampled_from(list(o.OdriveFirmware)))
+    spec = o.FIRMWARE[fw].messages
+    cmd = draw(st.sampled_from(sorted(spec)))
+    node = draw(st.integers(min_value=0, max_value=63))
+    n = draw(st.sampled_from([spec[cmd].dlc, spec[cmd].dlc, 8]))  # mostly the DLC, sometimes padded to 8
+    data = bytearray(draw(st.binary(min_size=n, max_size=n)))
+    if cmd in (o.CommandId.HEARTBEAT, o.CommandId.SET_AXIS_STATE) and draw(st.booleans()):
+        data[4 if cmd is o.CommandId.HEARTBEAT else 0] = draw(st.sampled_from([int(s) for s in o.AxisState]))
+        if cmd is o.CommandId.SET_AXIS_STATE:
+            data[1:4] = bytes(3)
+    if cmd is o.CommandId.SET_CONTROLLER_MODE and draw(st.booleans()):
+        data[0:8] = struct.pack("<II", draw(st.sampled_from([int(m) for m in o.ControlMode])),
+                                draw(st.sampled_from([int(m) for m in o.InputMode])))
+    return fw, o.arbitration_id(node, cmd), bytes(data)
+
+
+@settings(max_examples=3000, deadline=None)
+@given(frame=_data_frames())
+def test_fuzz_decode_then_encode_gives_the_same_bytes(frame: tuple[o.OdriveFirmware, int, bytes]) -> None:
+    fw, arb, data = frame
+    try:
+        node, msg = o.decode(arb, data, firmware=fw)
+    except ProtocolError:
+        return
+    _, cmd = o.split_arbitration_id(arb, firmware=fw)
+    if isinstance(msg, o.RemoteRequest):  # 0.5.x: an empty Get_* data frame is a request
+        assert fw is o.OdriveFirmware.V0_5 and data == b"" and msg == o.RemoteRequest(cmd, 0)
+        return
+    assert o.encode(node, msg, firmware=fw) == (arb, _kept(fw, cmd, data))
+    assert o.decode(arb, _kept(fw, cmd, data), firmware=fw) == (node, msg)  # the kept form: a fixed point
+
+
+@settings(max_examples=300, deadline=None)
+@given(fw=st.sampled_from(list(o.OdriveFirmware)), node=st.integers(min_value=0, max_value=63), data=st.data())
+def test_remote_request_round_trip(fw: o.OdriveFirmware, node: int, data: st.DataObject) -> None:
+    spec = o.FIRMWARE[fw].messages
+    cmd = data.draw(st.sampled_from(sorted(c for c, m in spec.items() if m.rtr)))
+    arb, dlc = o.encode_request(node, cmd, firmware=fw)
+    assert (arb, dlc) == (o.arbitration_id(node, cmd), spec[cmd].dlc)
+    assert o.decode(arb, b"", is_remote=True, dlc=dlc, firmware=fw) == (node, o.RemoteRequest(cmd, dlc))
+
+
+def test_round_trip_drops_only_unmapped_bits() -> None:
+    hb = bytes.fromhex("01000000080001ff")  # 0.6.x: byte 7 is no signal, byte 6 only bit 0
+    assert o.encode(*o.decode(0x001, hb)) == (0x001, bytes.fromhex("0100000008000100"))
+    assert o.encode(*o.decode(0x001, bytes.fromhex("0100000008000100"))) == (0x001, bytes.fromhex("0100000008000100"))
+    assert o.encode(*o.decode(0x018, b"\x02")) == (0x018, b"\x01")  # Identify: a flag
+    torque = bytes.fromhex("0000803f") + b"\xaa" * 4  # Set_Input_Torque padded to 8: the padding is dropped
+    assert o.encode(*o.decode(0x00E, torque)) == (0x00E, bytes.fromhex("0000803f"))
+
+
 # ---- firmware 0.5.x (ODrive v3.x boards): the same functions with firmware=V0_5 ----------------
 # Golden frames from the 0.5.6 firmware (odriverobotics/ODrive fw-v0.5.6, can_simple.cpp send_heartbeat:
 # error u32, state u8, then motor / encoder / controller flag bytes, trajectory_done << 7 in byte 7) and
