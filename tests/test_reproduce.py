@@ -371,3 +371,79 @@ def test_each_verdict_turns_on_its_own_number(verdict_data: tuple[CasesData, Dua
         expect = [*base[:i], False, *base[i + 1:]]
         assert [c.ok for c in got] == expect, what
         assert [c.ok for c in got] == _rejudge(c2, d2), what
+
+
+# --------------------------------------------------------------------------- the committed copy is a rerun
+
+FENCE = re.compile(r"^```.*?^```", re.S | re.M)
+CODE_SPAN = re.compile(r"`[^`\n]*`")
+
+
+def _prose(text: str) -> str:
+    """The report without its fenced code blocks and inline code spans."""
+    return CODE_SPAN.sub("", FENCE.sub("", text))
+
+
+def _no_template_left(text: str) -> None:
+    """A brace in the prose is an f-string that was not one (`{setup.reference.amplitude_m * 1e3:g}` was)."""
+    prose = _prose(text)
+    bad = [line for line in prose.splitlines() if "{" in line or "}" in line]
+    assert not bad, bad[:3]
+
+
+def _deterministic(text: str) -> list[str]:
+    """The report's lines but the one naming the machine and library versions (report.ENVIRONMENT_PREFIX)."""
+    from rmtc_hil.app.report import ENVIRONMENT_PREFIX
+
+    lines = text.splitlines()
+    assert sum(line.startswith(ENVIRONMENT_PREFIX) for line in lines) == 1
+    return [line for line in lines if not line.startswith(ENVIRONMENT_PREFIX)]
+
+
+#: results.json numbers: the same machine gives the same bits; a tolerance far below any printed digit
+#: absorbs a library's different summation order (docs/testing.md)
+REL_TOL, ABS_TOL = 1e-9, 1e-12
+
+
+def _same_numbers(a: Any, b: Any, path: str = "") -> list[str]:
+    import math
+
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return [f"{path}: keys {sorted(set(a) ^ set(b))}"]
+        return [d for k in a for d in _same_numbers(a[k], b[k], f"{path}/{k}")]
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return [f"{path}: length {len(a)} != {len(b)}"]
+        return [d for i, (x, y) in enumerate(zip(a, b, strict=True)) for d in _same_numbers(x, y, f"{path}[{i}]")]
+    if isinstance(a, float) and isinstance(b, int | float) and not isinstance(b, bool):
+        return [] if math.isclose(a, b, rel_tol=REL_TOL, abs_tol=ABS_TOL) else [f"{path}: {a!r} != {b!r}"]
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]
+
+
+def test_no_template_text_in_the_reports(quick_report: Path) -> None:
+    _no_template_left((quick_report / "README.md").read_text(encoding="utf-8"))
+    _no_template_left((REPO / "docs" / "reproduce" / "README.md").read_text(encoding="utf-8"))
+    with pytest.raises(AssertionError):  # the check itself: the old §4 line
+        _no_template_left("reference y_d(t) = {setup.reference.amplitude_m * 1e3:g} mm, `{code}` is fine")
+    _no_template_left("`{code}` is fine\n```\n{block}\n```\n")
+
+
+@pytest.mark.slow
+def test_committed_copy_equals_a_fresh_full_run(tmp_path: Path) -> None:
+    """`rmtc-hil reproduce` (20 seeds) into a fresh directory: README.md equal to docs/reproduce/README.md line
+    for line but the environment line, results.json equal but its "environment" (numbers to 1e-9 relative).
+    A report change that is not regenerated, or a number that is not computed, fails here."""
+    out = tmp_path / "fresh"
+    assert main(["reproduce", "--out", str(out)]) == 0
+    committed = REPO / "docs" / "reproduce"
+    fresh_text = (out / "README.md").read_text(encoding="utf-8")
+    _no_template_left(fresh_text)
+    assert _deterministic(fresh_text) == _deterministic((committed / "README.md").read_text(encoding="utf-8"))
+    fresh = json.loads((out / "results.json").read_text(encoding="utf-8"))
+    old = json.loads((committed / "results.json").read_text(encoding="utf-8"))
+    assert set(fresh.pop("environment")) == set(old.pop("environment")) == {
+        "python", "numpy", "scipy", "matplotlib", "system", "cpu"}
+    diffs = _same_numbers(fresh, old)
+    assert not diffs, diffs[:10]
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in committed.iterdir())

@@ -23,10 +23,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from rmtc_hil.core.analysis import LoopAnalysis
-from rmtc_hil.core.controllers import ControllerGains, q_text
+from rmtc_hil.core.controllers import ControllerGains, q_text, velocity_filter_lag_s
 from rmtc_hil.core.controllers import ControllerKind as K
 from rmtc_hil.core.design import RULE_TEXT, analyse_scenario, design_single
-from rmtc_hil.core.sim import SeedStats, SimSettings, paper_case, run_batch, seed_stats
+from rmtc_hil.core.sim import Disturbance, SeedStats, SimSettings, paper_case, run_batch, seed_stats
 from rmtc_hil.core.timing import DriveTiming, preset
 
 CASES = (1, 2, 3, 4)
@@ -130,22 +130,34 @@ def residual_m(s: SeedStats) -> float:
     return worst
 
 
+def _disturbance_text(dist: Disturbance) -> str:
+    return f"{dist.sine_amplitude_v:g} V, {dist.sine_omega_rad_s:g} rad/s"
+
+
 def render(d: DelayData) -> list[str]:
     """Markdown lines of section 6."""
     lines: list[str] = []
     add = lines.append
     n = len(d.seeds)
     tms = timings()
+    period = SimSettings().period_s
+    cia, od = preset("cia402-sync"), preset("odrive-async")
+    enc_hz = 1.0 / (od.encoder_period_s or period)
     add("## 6. With drive delay")
     add("")
     add("Real drives are not the paper's ideal drive. A CiA 402 drive applies a synchronous RPDO at the *next* "
-      "SYNC, one period after it was computed, through its current loop (`cia402-sync`: 1 period + a 0.2 ms "
+      "SYNC, one period after it was computed, through its current loop (`cia402-sync`: "
+      f"{cia.input_delay_samples} period + a {cia.torque_lag_s * 1e3:g} ms "
       "first-order lag, encoder latched at SYNC, per-mille torque); an ODrive applies torque when it arrives "
-      "(0.2 ms into the cycle, current loop τ = 1 ms) but samples its encoder on its own 1 kHz clock, so the "
-      "position the master reads is 0 to T old (`odrive-async`: the phase here is 0.5 T, drift 50 ppm). The "
+      f"({od.input_delay_fraction * period * 1e3:g} ms into the cycle, current loop τ = {od.torque_lag_s * 1e3:g} ms) "
+      f"but samples its encoder on its own {enc_hz / 1e3:g} kHz clock, so the "
+      "position the master reads is 0 to T old (`odrive-async`: the phase here is "
+      f"{od.encoder_phase_s / period:g} T, drift {od.encoder_drift_ppm:g} ppm). The "
       "same timing model drives the simulator and the emulator (rmtc_hil.core.timing).")
     add("")
-    add(f"Worst settle time to ±10 µm over {n} seeds, as a multiple of t_f (\"never\": at least one seed does not "
+    band_um = SimSettings().settle_band_m * 1e6
+    add(f"Worst settle time to ±{band_um:g} µm over {n} seeds, as a multiple of t_f (\"never\": at least one seed "
+      "does not "
       f"settle within the {DURATION_S:g} s run):")
     add("")
     for case in CASES:
@@ -180,9 +192,10 @@ def render(d: DelayData) -> list[str]:
       + (f"At zero delay the paper's gains leave a delay margin of only {dm0 * 1e3:.2f} ms (ours) and "
          f"{dmp * 1e3:.2f} ms (the paper's law): " if dm0 is not None and dmp is not None else "")
       + "less than the one period a CiA 402 drive adds, before its current loop and the filter (39)'s own "
-        "≈0.93 ms lag are counted. "
+        f"≈{velocity_filter_lag_s(period, ControllerGains().velocity_filter_w) * 1e3:.2f} ms lag are counted. "
       + (f"With one period of delay the same law's loop is unstable (max |z| = {unaware1.spectral_radius:.3f}); "
-         "it saturates into a limit cycle of tens of µm around the target instead of settling."
+         f"it saturates into a limit cycle around the target instead of settling (case 1: up to "
+         f"{residual_m(d.stats[(3, 1, 1)]) * 1e6:.1f} µm over the last {RESIDUAL_WINDOW_S:g} s, worst seed)."
          if unaware1 is not None and not unaware1.stable else "")
       + " Shifting the observers' u(k−1) by the delay (what the daemon did before) keeps the compensation "
         "consistent but leaves the PD acting on a state that is more than a period old.")
@@ -201,8 +214,9 @@ def render(d: DelayData) -> list[str]:
     if st4.count == len(s4.seeds):
         add(f"**Case 4 and the paper's law.** Made delay-aware, it settles case 4 at one period in every seed "
           f"(worst {st4.max / s4['t_f'].mean:.3f}·t_f; its error over the last {RESIDUAL_WINDOW_S:g} s stays within "
-          f"{resid:.1f} µm). With the paper's first-order Q the rule reaches only 215 rad/s there and 10–12 µm of "
-          "the 0.2 V, 40 rad/s disturbance remain, at the band: the RPC's ψ̂_F difference feeds the command back "
+          f"{resid:.1f} µm). With the paper's first-order Q the rule reaches a lower bandwidth there and more of "
+          f"the {_disturbance_text(paper_case(4).disturbance)} disturbance remains, at the band (docs/drive-timing.md "
+          "has that run's figures; this report does not repeat it): the RPC's ψ̂_F difference feeds the command back "
           "through a high pass that costs gain margin. The rule's second-order Q "
           f"(q_order {g4.q_order}: {q_text(g4.q_gain, g4.q_pole, g4.q_order)}) rolls that feedback off and "
           "cancels the observer's own lag, so the loop reaches a higher bandwidth (docs/drive-timing.md).")

@@ -45,6 +45,7 @@ from rmtc_hil.core.sim import (
     SeedStats,
     Sensor,
     SimResult,
+    SimSettings,
     SingleStageScenario,
     Stat,
     paper_case,
@@ -58,12 +59,26 @@ FloatArray = NDArray[np.float64]
 
 K = ControllerKind
 CASES = (1, 2, 3, 4)
-CASE_LABELS = {
-    1: "case 1: no uncertainty",
-    2: "case 2: a_r = 1.1a, b_r = 1.1b",
-    3: "case 3: Coulomb friction ±0.1 V",
-    4: "case 4: d(t) = 0.2·sin(40t) V",
-}
+
+
+def _case_label(case: int) -> str:
+    """The case's label, its numbers read from the scenario the report runs (core.sim.paper_case)."""
+    sc = paper_case(case)
+    if case == 2:
+        return (f"case 2: a_r = {sc.plant.a / sc.nominal.a:g}a, b_r = {sc.plant.b / sc.nominal.b:g}b")
+    if case == 3:
+        return f"case 3: Coulomb friction ±{sc.plant.coulomb_pos_v:g} V"
+    if case == 4:
+        d = sc.disturbance
+        return f"case 4: d(t) = {d.sine_amplitude_v:g}·sin({d.sine_omega_rad_s:g}t) V"
+    return "case 1: no uncertainty"
+
+
+CASE_LABELS = {c: _case_label(c) for c in CASES}
+#: the paper's printed t_s and t_f of (9)–(16) for ÿ + 10ẏ = 5u, D = 100 mm (quoted, to compare with)
+PAPER_T_S, PAPER_T_F = 0.2657, 0.3315
+#: the simulator's second settle band (core.sim: ``settle_time_50um_s``)
+SETTLE_WIDE_M = 50e-6
 SINGLE_KINDS = (K.PTOS, K.PTOS_CONTINUOUS, K.RMTC, K.RMTC_FF)
 TRACKING_KINDS = (K.PD, K.PD_PO, K.RMTC, K.RMTC_FF)
 FULL_SEEDS = 20
@@ -382,31 +397,44 @@ def _settle_max(s: SeedStats) -> float | None:
     return None if st.count < len(s.seeds) else st.max
 
 
+#: the targets of issue 2 (their text in the claims is printed from these)
+FF_SETTLE_LIMIT = {1: 1.02, 2: 1.02, 3: 1.02, 4: 1.04}  #: rmtc-ff settles by this multiple of t_f
+FF_RMS_LIMIT_M = 10e-6
+PAPER_FINAL_LIMIT_M = 5e-6
+PTOS_SLOWER_BY = 0.1  #: PTOS (printed set) settles at least this many t_f after rmtc-ff's worst seed
+DUAL_SETTLE_LIMIT = 1.03
+STROKE_CUT_MIN = 0.2
+
+
 def checks(cases: CasesData, dual: DualData) -> list[Check]:
     """The issue-2 targets, each judged on a stated basis: every seed (the worst one) wherever the
     target is a guarantee, the mean over seeds where it characterises a behaviour."""
     out: list[Check] = []
     um = 1e6
     every = "every seed"
+    sc = cases.stats[(1, K.RMTC_FF)].results[0].scenario
+    assert isinstance(sc, SingleStageScenario)
+    band = f"±{sc.settings.settle_band_m * um:g} µm"
     for c in CASES:
         s = cases.stats[(c, K.RMTC_FF)]
-        lim = 1.04 if c == 4 else 1.02
+        lim = FF_SETTLE_LIMIT[c]
         tf = s["t_f"].mean
         worst = _settle_max(s)
         rms = s["rms_tracking_error_m"].max
-        ok = worst is not None and worst <= lim * tf and rms <= 10e-6
+        ok = worst is not None and worst <= lim * tf and rms <= FF_RMS_LIMIT_M
         meas = ("never settles in some run" if worst is None else f"worst settle {worst:.4f} s = {worst / tf:.3f}·t_f")
-        out.append(Check(f"rmtc-ff, {CASE_LABELS[c]}: settles to ±10 µm within {round((lim - 1) * 100)}% of t_f, "
-                         "RMS tracking ≤ 10 µm", f"{meas}; worst RMS {rms * um:.2f} µm", ok, every))
+        out.append(Check(f"rmtc-ff, {CASE_LABELS[c]}: settles to {band} within {(lim - 1) * 100:.0f}% of t_f, "
+                         f"RMS tracking ≤ {FF_RMS_LIMIT_M * um:g} µm", f"{meas}; worst RMS {rms * um:.2f} µm", ok,
+                         every))
     for c in CASES:
         s = cases.stats[(c, K.RMTC)]
         rms, ov, fe = s["rms_tracking_error_m"], s["overshoot_m"], s["final_error_m"]
         scale = paper_law_error_scale_m(s)
         lo, hi = (1.0 - PAPER_LAW_BAND) * scale, (1.0 + PAPER_LAW_BAND) * scale
-        ok = (lo <= rms.min and rms.max <= hi and lo <= ov.min and ov.max <= hi and fe.mean <= 5e-6)
+        ok = (lo <= rms.min and rms.max <= hi and lo <= ov.min and ov.max <= hi and fe.mean <= PAPER_FINAL_LIMIT_M)
         out.append(Check(f"rmtc (paper's law), {CASE_LABELS[c]}: RMS tracking error and overshoot within "
                          f"±{PAPER_LAW_BAND * 100:.0f}% of u_d/K_P = {scale * um:.1f} µm (no feed-forward), "
-                         "final error ≤ 5 µm",
+                         f"final error ≤ {PAPER_FINAL_LIMIT_M * um:g} µm",
                          f"RMS {rms.min * um:.1f}–{rms.max * um:.1f} µm, overshoot {ov.min * um:.1f}–"
                          f"{ov.max * um:.1f} µm (every seed); final error {fe.mean * um:.2f} µm (mean; worst seed "
                          f"{fe.max * um:.2f} µm)", ok, "every seed (RMS, overshoot); mean over seeds (final error)"))
@@ -417,11 +445,11 @@ def checks(cases: CasesData, dual: DualData) -> list[Check]:
         fmax = _settle_max(f)
         if c in (3, 4):
             ok = pm.count == 0
-            claim = f"ptos (printed set), {CASE_LABELS[c]}: never reaches ±10 µm"
+            claim = f"ptos (printed set), {CASE_LABELS[c]}: never reaches {band}"
         else:
             tf = f["t_f"].mean
-            ok = fmax is not None and (pm.count == 0 or (pm.min is not None and pm.min > fmax + 0.1 * tf))
-            claim = f"ptos (printed set), {CASE_LABELS[c]}: clearly slower than rmtc-ff (by > 0.1·t_f)"
+            ok = fmax is not None and (pm.count == 0 or (pm.min is not None and pm.min > fmax + PTOS_SLOWER_BY * tf))
+            claim = f"ptos (printed set), {CASE_LABELS[c]}: clearly slower than rmtc-ff (by > {PTOS_SLOWER_BY:g}·t_f)"
         meas = (f"settled in {pm.count}/{len(p.seeds)} runs"
                 + (f", fastest {pm.min:.4f} s" if pm.min is not None else "")
                 + (f" (rmtc-ff worst {fmax:.4f} s)" if fmax is not None and c in (1, 2) else "")
@@ -430,26 +458,29 @@ def checks(cases: CasesData, dual: DualData) -> list[Check]:
     tf = dual.no_nmc["t_f"].mean
     alone = dual.coarse_alone["settle_time_s"]
     worst = _settle_max(dual.no_nmc)
-    ok = worst is not None and worst <= 1.03 * tf and alone.min is not None and worst < alone.min
-    out.append(Check("dual stage case 3 (Fig. 11(a)): end point settles within 3% of t_f, clearly faster than the "
-                     "coarse stage alone",
+    dual_pct = f"{(DUAL_SETTLE_LIMIT - 1) * 100:.0f}%"
+    ok = worst is not None and worst <= DUAL_SETTLE_LIMIT * tf and alone.min is not None and worst < alone.min
+    out.append(Check(f"dual stage case 3 (Fig. 11(a)): end point settles within {dual_pct} of t_f, clearly faster "
+                     "than the coarse stage alone",
                      ("never settles in some run" if worst is None else f"worst {worst:.4f} s = {worst / tf:.3f}·t_f")
                      + "; coarse alone: " + (f"fastest {alone.min:.4f} s" if alone.min is not None else "never"),
                      ok, every))
     st = dual.nmc["settle_time_s"]
     worst_nmc = _settle_max(dual.nmc)
-    ok = worst_nmc is not None and worst_nmc <= 1.03 * tf
-    out.append(Check("dual stage case 3 with NMC (Fig. 11(b)): the end point settles as without NMC, within 3% of t_f",
+    ok = worst_nmc is not None and worst_nmc <= DUAL_SETTLE_LIMIT * tf
+    out.append(Check("dual stage case 3 with NMC (Fig. 11(b)): the end point settles as without NMC, within "
+                     f"{dual_pct} of t_f",
                      "never settles in some run" if worst_nmc is None or st.mean is None else
                      f"worst {worst_nmc:.4f} s = {worst_nmc / tf:.3f}·t_f (mean over seeds {st.mean / tf:.3f}·t_f)",
                      ok, every))
     cut = dual.stroke_cut
     mean_cut = 1.0 - dual.nmc["fine_stroke_max_m"].mean / dual.no_nmc["fine_stroke_max_m"].mean
     hits = dual.nmc["fine_limit_hits"].max
-    out.append(Check("NMC cuts the fine stage's peak stroke by ≥ 20% and never hits ±R",
+    out.append(Check(f"NMC cuts the fine stage's peak stroke by ≥ {STROKE_CUT_MIN * 100:.0f}% and never hits ±R",
                      f"peak stroke {dual.no_nmc['fine_stroke_max_m'].max * um:.1f} → "
                      f"{dual.nmc['fine_stroke_max_m'].max * um:.1f} µm (−{cut * 100:.1f}%; mean over seeds "
-                     f"−{mean_cut * 100:.1f}%), samples at ±R: {hits:g}", cut >= 0.2 and mean_cut >= 0.2 and hits == 0,
+                     f"−{mean_cut * 100:.1f}%), samples at ±R: {hits:g}",
+                     cut >= STROKE_CUT_MIN and mean_cut >= STROKE_CUT_MIN and hits == 0,
                      "peak over all seeds, and the mean"))
     return out
 
@@ -516,15 +547,15 @@ def figures(rep: Report) -> dict[str, Figure]:
     out: dict[str, Figure] = {}
     t = np.linspace(0.0, max(m.damped.t_f, m.inertia.t_f) * 1.05, 600)
     curves = []
-    for label, tr in (("ÿ + 10ẏ = 5u", m.damped), ("ÿ = 5u (pure inertia)", m.inertia),
-                      ("ÿ + 10ẏ = 5(u − 0.1·sgn ẏ) (Remark 1)", m.friction)):
+    for label, tr in ((_mtt_label(m.damped), m.damped), (_mtt_label(m.inertia) + " (pure inertia)", m.inertia),
+                      (_mtt_label(m.friction) + " (Remark 1)", m.friction)):
         y, v, _ = tr.sample(t)
         curves.append((label, y, v))
     out[FIGURES["mtt_phase"]] = plots.mtt_phase_figure(
-        curves, "Fig. 3: minimum-time trajectories in the phase plane, D = 100 mm")
+        curves, f"Fig. 3: minimum-time trajectories in the phase plane, D = {m.damped.distance * 1e3:g} mm")
     marks = [(f"t_s {m.damped.t_s:.4f}", m.damped.t_s), (f"t_f {m.damped.t_f:.4f}", m.damped.t_f)]
     out[FIGURES["mtt_time"]] = plots.mtt_time_figure(
-        t, curves, marks, "Fig. 4: position and velocity vs time (marks: t_s, t_f of ÿ + 10ẏ = 5u)")
+        t, curves, marks, f"Fig. 4: position and velocity vs time (marks: t_s, t_f of {_mtt_label(m.damped)})")
     out[FIGURES["errata"]] = plots.errata_figure(
         m.decel_t, m.decel_printed_m, m.decel_corrected_m, m.damped.target,
         f"(14) as printed ends at {m.printed_14_end_m * 1e3:.2f} mm; corrected: "
@@ -534,11 +565,11 @@ def figures(rep: Report) -> dict[str, Figure]:
     out[FIGURES["ptos"]] = plots.cases_figure(
         [[st[(c, K.PTOS)].results[0] for c in CASES], [st[(c, K.PTOS_CONTINUOUS)].results[0] for c in CASES]],
         ["ptos (printed)", "ptos-continuous"], labels,
-        f"Fig. 8: PTOS, four cases (seed {rep.seeds[0]}); dashed: ±10 µm, dotted: t_f")
+        f"Fig. 8: PTOS, four cases (seed {rep.seeds[0]}); dashed: ±{_BAND_UM} µm, dotted: t_f")
     out[FIGURES["rmtc"]] = plots.cases_figure(
         [[st[(c, K.RMTC)].results[0] for c in CASES], [st[(c, K.RMTC_FF)].results[0] for c in CASES]],
         ["rmtc (paper)", "rmtc-ff (ext.)"], labels,
-        f"Fig. 9: RMTC, four cases (seed {rep.seeds[0]}); dashed: ±10 µm, dotted: t_f")
+        f"Fig. 9: RMTC, four cases (seed {rep.seeds[0]}); dashed: ±{_BAND_UM} µm, dotted: t_f")
     out[FIGURES["friction"]] = plots.friction_figure(
         st[(3, K.PTOS)].results[0],
         [("rmtc (paper)", st[(3, K.RMTC)].results[0]), ("rmtc-ff (ext.)", st[(3, K.RMTC_FF)].results[0])],
@@ -553,7 +584,8 @@ def figures(rep: Report) -> dict[str, Figure]:
     t13 = trk.runs[K.RMTC].t
     out[FIGURES["tracking"]] = plots.tracking_figure(
         t13, trk.runs[K.RMTC].y_d, errs, np.array([trk.setup.disturbance.value(x) for x in t13]),
-        f"Fig. 13-like: RPC (21) vs PO (19), experiment's bottom stage, ψ(t) = 3·sin(20t) V (seed {rep.seeds[0]})")
+        f"Fig. 13-like: RPC (21) vs PO (19), experiment's bottom stage, ψ(t) = {_psi_text(trk.setup.disturbance)} "
+        f"(seed {rep.seeds[0]})")
     return out
 
 
@@ -566,6 +598,17 @@ _TRACK_LABELS = {
 
 
 # --------------------------------------------------------------------------- Markdown
+
+
+def _psi_text(d: Disturbance) -> str:
+    return f"{d.sine_amplitude_v:g}·sin({d.sine_omega_rad_s:g}t) V"
+
+
+def _mtt_label(tr: MinimumTimeTrajectory) -> str:
+    """The trajectory's plant as an equation: ÿ + aẏ = b(u − f_c sgn ẏ), from its own a, b, f_c."""
+    lhs = "ÿ" if tr.a == 0.0 else f"ÿ + {tr.a:g}ẏ"
+    u = f"(u − {tr.coulomb:g} sgn ẏ)" if tr.coulomb else "u"
+    return f"{lhs} = {tr.b:g}{u}"
 
 
 def _um(x: float | None, nd: int = 1) -> str:
@@ -618,7 +661,9 @@ def _stats_row(label: str, s: SeedStats, *, dual: bool = False) -> list[str]:
     return row
 
 
-_STATS_HEADER = ["law", "settle ±10 µm [s] mean [min, max]", "settle / t_f", "settle ±50 µm [s]",
+_BAND_UM = f"{SimSettings().settle_band_m * 1e6:g}"  #: the settle band of every scenario here (the default)
+_STATS_HEADER = ["law", f"settle ±{_BAND_UM} µm [s] mean [min, max]", "settle / t_f",
+                 f"settle ±{SETTLE_WIDE_M * 1e6:g} µm [s]",
                  "overshoot [µm]", "RMS tracking [µm]", "final error [µm]", "max \\|u\\| [V]"]
 
 _KIND_LABELS = {
@@ -629,39 +674,87 @@ _KIND_LABELS = {
 }
 
 
-def render_markdown(rep: Report) -> str:
+def _q1(g: ControllerGains) -> str:
+    return f"{g.q_gain:g}/(1 − {g.q_pole:g} z⁻¹)"
+
+
+def _pct(x: float) -> str:
+    return f"{x * 100:.1f} %"
+
+
+def environment() -> dict[str, str]:
+    """Where the run was made: the numbers are seeded (the same on any machine up to floating-point
+    rounding); this says which machine and library versions produced the committed copy."""
+    import os
+    import platform
+
+    import matplotlib
+    import scipy
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "matplotlib": matplotlib.__version__, "system": f"{platform.system()} {platform.machine()}",
+            "cpu": f"{cpu}, {os.cpu_count()} CPUs"}
+
+
+#: the line of the report that names the machine and library versions (the one line that is not a
+#: function of the seeds; tests/test_reproduce.py compares everything else with the committed copy)
+ENVIRONMENT_PREFIX = "Environment of this run: "
+
+
+def render_markdown(rep: Report, env: dict[str, str] | None = None) -> str:
     n = len(rep.seeds)
     lines: list[str] = []
     add = lines.append
+    sc1 = rep.cases.stats[(1, K.RMTC)].results[0].scenario
+    sc4 = rep.cases.stats[(4, K.RMTC)].results[0].scenario
+    assert isinstance(sc1, SingleStageScenario) and isinstance(sc4, SingleStageScenario)
+    g, cfg1 = sc1.gains, sc1.settings
+    sigma_um = sc1.sensor.noise_std_m * 1e6
+    rate = g.error_rate.value
+    delay0 = cfg1.delay_samples
+    band_um = cfg1.settle_band_m * 1e6
+    omega_p = math.sqrt(g.k_p)
+    env = env if env is not None else environment()
     add("# Reproduction of the paper's simulation section")
     add("")
     add(f"Generated by `rmtc-hil reproduce{' --quick' if rep.quick else ''}` (rmtc-hil {__version__}). "
       f"Every number below is measured by this run: {n} noise seeds ({rep.seeds[0]}…{rep.seeds[-1]}) per table "
       "row, statistics over the seeds; figures show the first seed. Paper: \"Robust Minimum-Time Control with "
       "Coarse/Fine Dual-Stage Mechanism\", read with the corrections of its garbled equations in "
-      "`docs/paper-notes.md`.")
+      "`docs/paper-notes.md`. The numbers are a function of the seeds alone (no wall-clock time, no real-time "
+      "run): a rerun on the machine below gives this text again (tests/test_reproduce.py checks it); another "
+      "machine or other library versions may differ in the last digit printed.")
+    add("")
+    add(ENVIRONMENT_PREFIX + "; ".join(f"{k} {v}" for k, v in env.items()) + ".")
     if rep.quick:
         add("")
         add(f"> **Quick run** (`--quick`, {n} seeds): a fast check, not the reference figures. "
-          "The committed copy in `docs/reproduce/` is the full 20-seed run.")
+          f"The committed copy in `docs/reproduce/` is the full {FULL_SEEDS}-seed run.")
     add("")
     add("## Common set-up and assumptions")
     add("")
-    add("- Sample period T = 1 ms; the plant is integrated exactly over each sample with the input held (ZOH), "
-      "Coulomb friction and zero-velocity events in closed form; a time-varying disturbance is held at the "
-      "midpoints of 10 sub-steps per sample.")
-    add("- Position sensor: x1(k) = y(t_k) + v(k), v ~ N(0, (1 µm)²), one seeded generator per run, no quantisation. "
-      "Velocity: the filter (39), w = 0.3.")
-    add("- Input delay: **0 samples** (u(k) acts at once, the paper's idealisation) unless a row says otherwise; the "
-      "daemon's one-sample delay is shown in the sensitivity table.")
-    add("- ė (the paper does not say how it is formed): **filtered-difference** — the filter (39) applied to "
+    add(f"- Sample period T = {cfg1.period_s * 1e3:g} ms; the plant is integrated exactly over each sample with the "
+      "input held (ZOH), Coulomb friction and zero-velocity events in closed form; a time-varying disturbance is "
+      f"held at the midpoints of {sc4.settings.substeps_for([sc4.disturbance])} sub-steps per sample.")
+    add(f"- Position sensor: x1(k) = y(t_k) + v(k), v ~ N(0, ({sigma_um:g} µm)²), one seeded generator per run, "
+      f"no quantisation. Velocity: the filter (39), w = {g.velocity_filter_w:g}.")
+    add(f"- Input delay: **{delay0} samples** (u(k) acts at once, the paper's idealisation) unless a row says "
+      "otherwise; the daemon's one-sample delay is shown in the sensitivity table.")
+    add(f"- ė (the paper does not say how it is formed): **{rate}** — the filter (39) applied to "
       "e = y_d − x1 — unless a row says otherwise; `reference-minus-estimate` = ẏ_d − x2 is the alternative.")
-    add("- RMTC gains (paper): K_P = 90² = 8100 V/m, K_D = 2·0.85·90 = 153 V/(m/s), Q(z) = 0.15/(1 − 0.85 z⁻¹), "
-      "|u| ≤ 1.3 V. MTT from the nominal model (a, b) = (10, 5), D = 100 mm, eqs. (9)–(16) as corrected.")
-    add("- Metrics on the **true** position: settle = the last entry into ±10 µm (or ±50 µm) of the target that "
-      "then holds for ≥ 50 ms up to the end of the 0.5 s run ('never' otherwise); overshoot = the largest "
-      "excursion past the target; RMS tracking = RMS(y − y_d) over 0 ≤ t ≤ t_f; final error = |y − D| at "
-      "t = 0.5 s.")
+    add(f"- RMTC gains (paper): K_P = {omega_p:g}² = {g.k_p:g} V/m, K_D = 2·{g.k_d / (2 * omega_p):g}·{omega_p:g} = "
+      f"{g.k_d:g} V/(m/s), Q(z) = {_q1(g)}, |u| ≤ {g.u_max_v:g} V. MTT from the nominal model (a, b) = "
+      f"({sc1.nominal.a:g}, {sc1.nominal.b:g}), D = {sc1.distance_m * 1e3:g} mm, eqs. (9)–(16) as corrected.")
+    add(f"- Metrics on the **true** position: settle = the last entry into ±{band_um:g} µm (or "
+      f"±{SETTLE_WIDE_M * 1e6:g} µm) of the target that then holds for ≥ {cfg1.settle_hold_s * 1e3:g} ms up to "
+      f"the end of the {cfg1.duration_s:g} s run ('never' otherwise); overshoot = the largest excursion past the "
+      f"target; RMS tracking = RMS(y − y_d) over 0 ≤ t ≤ t_f; final error = |y − D| at t = {cfg1.duration_s:g} s.")
     add("- `rmtc` is the paper's law (MTT + PD + RPC (21), **no feed-forward**). `rmtc-ff` adds the model "
       "feed-forward u_d(k) = B⁺(x_d(k+1) − A·x_d(k)) from the MTT and a reference-aided observer velocity: "
       "**our extension, not in the paper**, labelled as such everywhere.")
@@ -675,11 +768,12 @@ def render_markdown(rep: Report) -> str:
       "simulation, no noise.")
     add("")
     rows = []
-    for label, tr, paper in (("ÿ + 10ẏ = 5u", m.damped, "t_s = 0.2657, t_f = 0.3315"),
-                             ("ÿ = 5u (pure inertia)", m.inertia, "–"),
-                             ("ÿ + 10ẏ = 5(u − 0.1 sgn ẏ), Remark 1", m.friction, "–")):
+    dist_mm = f"D = {m.damped.distance * 1e3:g} mm"
+    for label, tr, paper in ((_mtt_label(m.damped), m.damped, f"t_s = {PAPER_T_S}, t_f = {PAPER_T_F}"),
+                             (_mtt_label(m.inertia) + " (pure inertia)", m.inertia, "–"),
+                             (_mtt_label(m.friction) + ", Remark 1", m.friction, "–")):
         rows.append([label, f"{tr.t_s:.4f}", f"{tr.t_f:.4f}", f"{tr.v_s * 1e3:.1f}", paper])
-    lines += _table(["plant (D = 100 mm)", "t_s [s]", "t_f [s]", "ẏ(t_s) [mm/s]", "paper"], rows)
+    lines += _table([f"plant ({dist_mm})", "t_s [s]", "t_f [s]", "ẏ(t_s) [mm/s]", "paper"], rows)
     add("")
     add(f"![Fig. 3]({FIGURES['mtt_phase']})")
     add("")
@@ -688,10 +782,11 @@ def render_markdown(rep: Report) -> str:
     add("The viscous term makes the profile asymmetric (friction resists the acceleration and helps the "
       "deceleration: the deceleration arc is short, t_f − t_s = "
       f"{(m.damped.t_f - m.damped.t_s) * 1e3:.1f} ms against t_s = {m.damped.t_s * 1e3:.1f} ms) and the move "
-      f"slower than for the pure inertia ({m.damped.t_f:.4f} s vs {m.inertia.t_f:.4f} s). t_s and t_f match the "
-      "paper's printed values.")
+      f"slower than for the pure inertia ({m.damped.t_f:.4f} s vs {m.inertia.t_f:.4f} s). t_s and t_f "
+      + ("match" if (round(m.damped.t_s, 4), round(m.damped.t_f, 4)) == (PAPER_T_S, PAPER_T_F) else
+         "**do not match**") + " the paper's printed values.")
     add("")
-    add("**The printed equations fail** (paper's plant, D = 100 mm):")
+    add(f"**The printed equations fail** (paper's plant, {dist_mm}):")
     add("")
     lines += _table(["", "as printed", "corrected (docs/paper-notes.md)"], [
         ["(13) t_f = t_s + (1/a)·ln(1 + (a/b)·ẏ(t_f)): with ẏ(t_f) = 0",
@@ -708,10 +803,12 @@ def render_markdown(rep: Report) -> str:
     add("## 2. PTOS vs RMTC, four cases (Figs. 8–10)")
     add("")
     yl, phi, k1 = rep.cases.ptos_continuous
-    add(f"Mode: single stage, {n} seeds, ė filtered-difference, input delay 0, σ = 1 µm. PTOS (35)–(36) with h1 as "
-      "corrected (docs/paper-notes.md), output u = −sat(h*/Φ) (the normalised law, |u| ≤ 1), measured position and the "
-      "filtered velocity (39); a regulator to D (it does not follow the MTT, so its 'RMS tracking' is only the "
-      "distance to the MTT). `ptos` = the printed set (y_l, Φ, k1) = (0.1 mm, 0.5 mm, 0.052 s), which is not "
+    pp = PtosParams()
+    add(f"Mode: single stage, {n} seeds, ė {rate}, input delay {delay0}, σ = {sigma_um:g} µm. PTOS (35)–(36) with "
+      "h1 as corrected (docs/paper-notes.md), output u = −sat(h*/Φ) (the normalised law, "
+      f"|u| ≤ {pp.u_scale_v:g}), measured position and the filtered velocity (39); a regulator to D (it does not "
+      "follow the MTT, so its 'RMS tracking' is only the distance to the MTT). `ptos` = the printed set "
+      f"(y_l, Φ, k1) = ({pp.y_l_m * 1e3:g} mm, {pp.phi_m * 1e3:g} mm, {pp.k1_s:g} s), which is not "
       f"self-consistent; `ptos-continuous` = Φ and k1 from y_l = {yl * 1e3:.1f} mm by continuity: "
       f"Φ = {phi * 1e3:.4f} mm, k1 = {k1:.5f} s.")
     add("")
@@ -728,10 +825,13 @@ def render_markdown(rep: Report) -> str:
     add(f"![Fig. 9]({FIGURES['rmtc']})")
     add("")
     fr = rep.friction
+    sc3 = rep.cases.stats[(3, K.RMTC)].results[0].scenario
+    assert isinstance(sc3, SingleStageScenario)
+    f3 = f"−{sc3.plant.coulomb_pos_v:g} V"
     add(f"![Fig. 10]({FIGURES['friction']})")
     add("")
-    add("ψ̂ reconstructing the Coulomb friction (case 3, seed 0). The friction acts on the input as "
-      "ψ = −F(ẏ) = −0.1 V while the stage moves forward:")
+    add(f"ψ̂ reconstructing the Coulomb friction (case 3, seed {rep.seeds[0]}). The friction acts on the input as "
+      f"ψ = −F(ẏ) = {f3} while the stage moves forward:")
     add("")
     lines += _table(["law", "mean ψ̂ accelerating/cruising [V]", "mean ψ̂ decelerating [V]", "RMS(ψ̂ − ψ) moving [V]"],
                 [[_KIND_LABELS[k], f"{fr.cruise_mean_v[k]:+.3f}", f"{fr.decel_mean_v[k]:+.3f}",
@@ -740,26 +840,46 @@ def render_markdown(rep: Report) -> str:
     add("**How this differs from the paper, and why.**")
     add("")
     st = rep.cases.stats
-    r_rms = st[(1, K.RMTC)]["rms_tracking_error_m"].mean
-    add(f"- `rmtc`, the paper's law, tracks the MTT with an error of ≈ {_um(r_rms, 0)} µm RMS and overshoots the "
-      "target by about as much in every case, settling well after t_f. This is what the law must do: it has "
-      "no feed-forward, so during the move the PD has to produce the whole input u ≈ ±1 V from the error, "
-      "e ≈ u/K_P = 1.3 V / 8100 V/m ≈ 160 µm at saturation (docs/paper-notes.md). The RPC cannot remove it: the motion "
-      "itself is not a perturbation of the nominal model. The paper only says that RMTC 'maintains relatively "
-      "small settling time around the target' (its figures are not recoverable from the text); the law as "
-      "written settles at ≈ 1.15·t_f after an overshoot of ≈ 120 µm. With the feed-forward (`rmtc-ff`, our "
-      "extension) the tracking error is a few µm and the end point settles at t_f to within a few per cent.")
+    paper_s = [st[(c, K.RMTC)] for c in CASES]
+    ours_s = [st[(c, K.RMTC_FF)] for c in CASES]
+
+    def span(vals: Sequence[float], scale: float, nd: int) -> str:
+        lo, hi = min(vals) * scale, max(vals) * scale
+        return f"{lo:.{nd}f}" if round(lo, nd) == round(hi, nd) else f"{lo:.{nd}f}–{hi:.{nd}f}"
+
+    r_rms = span([s["rms_tracking_error_m"].mean for s in paper_s], 1e6, 0)
+    r_ov = span([s["overshoot_m"].mean for s in paper_s], 1e6, 0)
+    r_settle = ("never settles in some case" if any(s["settle_time_s"].count == 0 for s in paper_s) else
+                span([s["settle_time_s"].mean / s["t_f"].mean for s in paper_s], 1.0, 2) + "·t_f")
+    scale_um = paper_law_error_scale_m(paper_s[0]) * 1e6
+    ff_rms = max(s["rms_tracking_error_m"].max for s in ours_s) * 1e6
+    ff_worst = [_settle_max(s) for s in ours_s]
+    ff_settle = ("does not settle in every run" if any(w is None for w in ff_worst) else
+                 "settles by " + f"{max(w / s['t_f'].mean for w, s in zip(ff_worst, ours_s, strict=True) if w):.3f}"
+                 + "·t_f on the worst seed")
+    add(f"- `rmtc`, the paper's law, tracks the MTT with an error of {r_rms} µm RMS (mean over seeds, cases 1–4) and "
+      f"overshoots the target by about as much ({r_ov} µm), settling well after t_f. This is what the law must do: "
+      f"it has no feed-forward, so during the move the PD has to produce the whole input u_d = ±{MTT_INPUT_V:g} V "
+      f"from the error, e ≈ u_d/K_P = {MTT_INPUT_V:g} V / {g.k_p:g} V/m ≈ {scale_um:.0f} µm "
+      f"({g.u_max_v / g.k_p * 1e6:.0f} µm at the {g.u_max_v:g} V saturation; docs/paper-notes.md). The RPC cannot "
+      "remove it: the motion itself is not a perturbation of the nominal model. The paper only says that RMTC "
+      "'maintains relatively small settling time around the target' (its figures are not recoverable from the "
+      f"text); the law as written settles at {r_settle} (mean over seeds) after that overshoot. With "
+      f"the feed-forward (`rmtc-ff`, our extension) the tracking error is at most {ff_rms:.1f} µm RMS and the end "
+      f"point {ff_settle} (cases 1–4).")
     p1 = st[(1, K.PTOS)]["settle_time_s"]
     p2 = st[(2, K.PTOS)]
+    p34 = [st[(c, K.PTOS)]["settle_time_s"].count for c in (3, 4)]
     add(f"- `ptos` with the printed set is clearly slower than the MTT: case 1 settles at "
       f"{_ratio(p1, st[(1, K.PTOS)]['t_f'].mean)}; in case 2 it settles in {p2['settle_time_s'].count}/{n} runs "
-      f"within the 0.5 s run (it creeps in from below, final error {_um(p2['final_error_m'].mean)} µm); with "
-      "friction (case 3) or the disturbance (case 4) it never settles to ±10 µm: it has no integral or "
+      f"within the {cfg1.duration_s:g} s run (it creeps in from below, final error "
+      f"{_um(p2['final_error_m'].mean)} µm); with friction (case 3) or the disturbance (case 4) it settles to "
+      f"±{band_um:g} µm in {p34[0]}/{n} and {p34[1]}/{n} runs: it has no integral or "
       "compensating action, so friction leaves a static error inside the linear region and the disturbance a "
       "residual oscillation. This "
       "agrees with the paper's message (PTOS depends on the uncertainty). The printed (Φ, k1) do not meet "
       "the continuity conditions of (36); the continuity-derived `ptos-continuous` is shown for comparison.")
-    add("- ψ̂ of both RMTC laws converges to the friction's −0.1 V while the stage moves forward (Fig. 10(b)); "
+    add(f"- ψ̂ of both RMTC laws converges to the friction's {f3} while the stage moves forward (Fig. 10(b)); "
       "the short excursions at t = 0, t_s and t_f are the observer's one-sample delay and the velocity "
       "filter's lag at the acceleration jumps; after t_f the stage dithers around the target, the friction "
       "flips sign with every micro-motion and the Q-filtered ψ̂ follows only its mean. Sign convention "
@@ -776,7 +896,7 @@ def render_markdown(rep: Report) -> str:
         rows.append([f"case {key.case}", key.kind.value, key.error_rate.value, str(key.input_delay_samples),
                      settle, ratio, _um(s["overshoot_m"].mean), _um(s["rms_tracking_error_m"].mean, 2),
                      _um(s["final_error_m"].mean, 2)])
-    lines += _table(["case", "law", "ė", "input delay", "settle ±10 µm [s]", "settle / t_f", "overshoot [µm]",
+    lines += _table(["case", "law", "ė", "input delay", f"settle ±{_BAND_UM} µm [s]", "settle / t_f", "overshoot [µm]",
                  "RMS tracking [µm]", "final error [µm]"], rows)
     add("")
     sens = rep.cases.sensitivity
@@ -800,18 +920,29 @@ def render_markdown(rep: Report) -> str:
     sc = d.no_nmc.results[0].scenario
     sc_nmc = d.nmc.results[0].scenario
     assert isinstance(sc, DualStageScenario) and isinstance(sc_nmc, DualStageScenario)
+    cg, fg = sc.coarse_gains, sc.fine_gains
+    # the fine PD's closed loop on its nominal model: ÿ2 + a2·ẏ2 = b2·(−K_P2·y2 − K_D2·ẏ2)
+    wn = math.sqrt(sc.fine_nominal.b * fg.k_p)
+    zeta2 = (sc.fine_nominal.a + sc.fine_nominal.b * fg.k_d) / (2.0 * wn)
+    # the coarse loop's dominant pole: the paper's law with the paper's gains at zero delay (section 6's analysis)
+    coarse_an = rep.delay.analysis[(0, 0)]
+    pole = (f", ≈ {wn / (-math.log(coarse_an.spectral_radius) / sc.settings.period_s):.1f}× the coarse loop's "
+            f"dominant pole (max |z| = {coarse_an.spectral_radius:.4f})"
+            if coarse_an is not None and coarse_an.stable else "")
     add("## 3. Dual stage, case 3, with and without null-motion control (Fig. 11)")
     add("")
-    add(f"Mode: coarse (a1, b1) = ({sc.coarse.a:g}, {sc.coarse.b:g}) with the case-3 friction ±0.1 V, coarse law "
-      f"`{d.no_nmc.modes['controller']}` (the paper's), K_P = 8100, K_D = 153, Q = 0.15/(1 − 0.85 z⁻¹); fine "
+    add(f"Mode: coarse (a1, b1) = ({sc.coarse.a:g}, {sc.coarse.b:g}) with the case-3 friction "
+      f"±{sc.coarse.coulomb_pos_v:g} V, coarse law `{d.no_nmc.modes['controller']}` (the paper's), "
+      f"K_P = {cg.k_p:g}, K_D = {cg.k_d:g}, Q = {_q1(cg)}; fine "
       f"(a2, b2) = ({sc.fine.a:g}, {sc.fine.b:g}), decoupled model (26)–(27), hard stops at ±R = "
-      f"{sc.fine_range_m * 1e3:g} mm, fine PD K_P2 = {sc.fine_gains.k_p:g} V/m, K_D2 = {sc.fine_gains.k_d:g} V/(m/s) "
-      "(ω_n = 250 rad/s, ζ = 0.7, ≈ 4.5× the coarse loop's dominant pole; the paper gives no fine gains), "
+      f"{sc.fine_range_m * 1e3:g} mm, fine PD K_P2 = {fg.k_p:g} V/m, K_D2 = {fg.k_d:g} V/(m/s) "
+      f"(ω_n = {wn:.0f} rad/s, ζ = {zeta2:.2f}{pole}; the paper gives no fine gains), "
       "no fine compensator, the clip (28)–(29) on the end-point error; NMC (33)–(34) as corrected "
       "(docs/paper-notes.md: "
       f"n1 = −H1/(H1+H2)·τ_o, n2 = H2/(H1+H2)·τ_o) with τ_o = −{sc_nmc.nmc.k_p:g}·y2 − "
-      f"{sc_nmc.nmc.k_d:g}·ẏ2. Both positions are measured with σ = 1 µm; {n} seeds, ė "
-      "filtered-difference, input delay 0. 'coarse stage alone' = the single-stage case 3 with the same coarse law.")
+      f"{sc_nmc.nmc.k_d:g}·ẏ2. Both positions are measured with σ = {sc.sensor.noise_std_m * 1e6:g} µm; {n} seeds, "
+      f"ė {cg.error_rate.value}, input delay {sc.settings.delay_samples}. 'coarse stage alone' = the single-stage "
+      "case 3 with the same coarse law.")
     add("")
     hdr = [*_STATS_HEADER, "fine stroke max [µm]", "fine stroke RMS [µm]", "samples at ±R (worst)"]
     hdr[-4] = "max \\|u\\| coarse / fine [V]"
@@ -825,11 +956,19 @@ def render_markdown(rep: Report) -> str:
     add("")
     add(f"![Fig. 11]({FIGURES['dual']})")
     add("")
+    e_alone = d.coarse_alone["rms_tracking_error_m"].mean * 1e6
+    e0 = d.no_nmc["rms_tracking_error_m"].mean * 1e6
+    e1 = d.nmc["rms_tracking_error_m"].mean * 1e6
+    w0, w1 = _settle_max(d.no_nmc), _settle_max(d.nmc)
+    tf_d = d.no_nmc["t_f"].mean
+    worse = ("" if w0 is None or w1 is None else
+             f", and its worst seed settles at {w1 / tf_d:.3f}·t_f against {w0 / tf_d:.3f}·t_f without it")
     add("**How this differs from the paper, and why.** The fine stage removes almost all of the coarse stage's "
-      "≈ 120 µm tracking error (the paper's law has no feed-forward), so the end point settles near t_f while "
-      "the coarse stage alone overshoots and settles much later, as in the paper. The NMC pulls the fine "
+      f"{e_alone:.0f} µm RMS tracking error (the paper's law has no feed-forward), so the end point settles near "
+      "t_f while the coarse stage alone overshoots and settles much later, as in the paper. The NMC pulls the fine "
       "stage home and cuts its stroke, but, unlike the paper's claim that the end point is 'almost not "
-      "changed', it costs a few µm of end-point error during the move: dynamic consistency removes the "
+      f"changed', it costs end-point error during the move (RMS tracking {e0:.2f} → {e1:.2f} µm, mean over "
+      f"seeds){worse}: dynamic consistency removes the "
       "end-point *acceleration* of (n1, n2), not the reaction of the two feedback loops to the null motion "
       "(the fine PD must hold y2 against n2, an error ≈ n2/K_P2).")
     add("")
@@ -839,16 +978,19 @@ def render_markdown(rep: Report) -> str:
     setup = trk.setup
     add("## 4. RPC (21) vs the perturbation observer (19) on a smooth reference (Fig. 13-like)")
     add("")
-    add(f"Mode: the experiment's bottom stage H1 = 0.2020 V/(m/s²), c1 = 2.25 V/(m/s), Coulomb friction "
+    psi = _psi_text(setup.disturbance)
+    add(f"Mode: the experiment's bottom stage H1 = {1.0 / setup.plant.b:.4f} V/(m/s²), "
+      f"c1 = {setup.plant.a / setup.plant.b:.2f} V/(m/s), Coulomb friction "
       f"C_f1 = {setup.plant.coulomb_pos_v:g} V (+) / {setup.plant.coulomb_neg_v:g} V (−), as plant and "
-      "(without friction) as nominal model; reference y_d(t) = {setup.reference.amplitude_m * 1e3:g} mm·"
+      f"(without friction) as nominal model; reference y_d(t) = {setup.reference.amplitude_m * 1e3:g} mm·"
       f"(1 − cos({setup.reference.omega_rad_s:.4g}·t)) "
-      f"over {setup.duration_s:g} s (not an MTT); disturbance ψ(t) = 3·sin(20t) V added to the input; the same PD for "
+      f"over {setup.duration_s:g} s (not an MTT); disturbance ψ(t) = {psi} added to the input; the same PD for "
       f"every law, K_P = {setup.gains.k_p:g} V/m, K_D = {setup.gains.k_d:g} V/(m/s), the same Q(z) = "
-      f"{setup.gains.q_gain:g}/(1 − {setup.gains.q_pole:g} z⁻¹); |u| ≤ {setup.gains.u_max_v:g} V; σ = 1 µm, "
-      "ė filtered-difference, "
-      f"input delay 0, {n} seeds; metrics from t = {setup.transient_s:g} s on. Assumptions (not in the paper): the "
-      "reference (Fig. 13(b) is not recoverable from the text), the PD gains and the ±10 V input range. This loop "
+      f"{_q1(setup.gains)}; |u| ≤ {setup.gains.u_max_v:g} V; σ = {setup.sensor.noise_std_m * 1e6:g} µm, "
+      f"ė {setup.gains.error_rate.value}, "
+      f"no input delay, {n} seeds; metrics from t = {setup.transient_s:g} s on. Assumptions (not in the paper): the "
+      f"reference (Fig. 13(b) is not recoverable from the text), the PD gains and the ±{setup.gains.u_max_v:g} V "
+      "input range. This loop "
       "is closed in `rmtc_hil/app/report.py` (`track_reference`) from the core's controllers and exact plant, "
       "because the simulator's reference is the MTT.")
     add("")
@@ -864,7 +1006,8 @@ def render_markdown(rep: Report) -> str:
     add("")
     add(f"![Fig. 13-like]({FIGURES['tracking']})")
     add("")
-    add("(`pd` is left out of the figure: its ±400 µm would hide the others; it is in the table.)")
+    pd_max = trk.runs[K.PD].max_abs_m.mean
+    add(f"(`pd` is left out of the figure: its ±{_um(pd_max, 0)} µm would hide the others; it is in the table.)")
     add("")
     gain = (1.0 - rpc / po) * 100 if rpc is not None and po else float("nan")
     add(f"**How this differs from the paper, and why.** The RPC tracks better than the PO, as in the paper, but "
@@ -872,7 +1015,8 @@ def render_markdown(rep: Report) -> str:
       "feed-forward observer enters only through its sample-to-sample difference, a high-pass of "
       "B⁺(x_d(k) − A·x_d(k−1)) − u(k−1), which is small on a smooth reference. What is left for both laws is "
       "the PD's error from the reference dynamics (≈ u_d/K_P; the motion is not a perturbation of the nominal "
-      "model) and the part of ψ(t) at 20 rad/s that Q's lag lets through. The paper's larger gap may come from "
+      f"model) and the part of ψ(t) at {setup.disturbance.sine_omega_rad_s:g} rad/s that Q's lag lets through. "
+      "The paper's larger gap may come from "
       "a different reference, gains or sample rate, none of which is given. Feeding the model input forward "
       "(`rmtc-ff`, our extension) removes the reference part, leaving the disturbance residual.")
     add("")
@@ -919,4 +1063,5 @@ def results_json(rep: Report) -> dict[str, Any]:
                       for k, r in rep.tracking.runs.items()},
         "checks": [dataclasses.asdict(c) for c in rep.checks],
         "drive_delay": delay_results(rep.delay),
+        "environment": environment(),  #: where this run was made (the one part that is not a function of the seeds)
     }
