@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
+import time
 from pathlib import Path
 from types import ModuleType
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -20,13 +23,22 @@ def _soak() -> ModuleType:
     return mod
 
 
+def _args(**kw: object) -> argparse.Namespace:
+    base: dict[str, object] = dict(
+        cycles=3000, config=str(REPO / "configs" / "demo.yaml"), sink="memory", ring=512, seed=2,
+        range=(-0.02, 0.02), tracemalloc=False, trace_frames=1, progress=False, out=None, clock="sim",
+        max_rss_growth_mib=1.0, max_drift_ms=10.0, max_overruns=None)
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
 def test_short_soak_is_exact_and_fault_free() -> None:
     soak = _soak()
-    args = argparse.Namespace(
-        cycles=3000, config=str(REPO / "configs" / "demo.yaml"), sink="memory", ring=512, seed=2,
-        range=(-0.02, 0.02), tracemalloc=False, trace_frames=1, progress=False, out=None)
-    out = soak.run(args)
-    assert out["ok"] is True
+    out = soak.run(_args())
+    assert out["ok"] is True and out["failed"] == []
+    assert out["clock"] == "sim" and out["drift"]["judged"] is False  # a simulated clock cannot drift
+    growth = out["rss_mib"]["growth_10pct_to_end_mib"]
+    assert growth is not None and growth <= 1.0  # measured: 0.0–0.1 MiB over these 2700 cycles
     assert out["cycles"] == 3000 and out["stop_reason"] == "3000 cycles done"
     d = out["drift"]
     assert d["exact"] and d["elapsed_sim_ns"] == 3000 * 1_000_000 and d["overruns"] == 0
@@ -51,3 +63,55 @@ def test_sim_stamp_follows_the_sim_clock_and_never_decreases() -> None:
     b = stamp()
     assert b >= a and b >= 6_000_000
     assert stamp() >= b  # within a cycle: real time passes on top of the cycle's simulated time
+
+
+def test_a_leak_fails_the_soak(monkeypatch: pytest.MonkeyPatch) -> None:
+    """RSS growth is part of pass/fail: 2 KiB kept per cycle (about 5 MiB over the run) fails it."""
+    soak = _soak()
+    kept: list[bytes] = []
+    feed = soak.Soak.feed
+
+    def leaky_feed(self: object) -> None:
+        kept.append(bytes(2048))
+        feed(self)
+
+    monkeypatch.setattr(soak.Soak, "feed", leaky_feed)
+    out = soak.run(_args())
+    assert out["ok"] is False and out["failed"] == ["rss growth"], out["failed"]
+    assert out["rss_mib"]["growth_10pct_to_end_mib"] > 4.0  # 2700 cycles × 2 KiB after the 10 % point ≈ 5.3 MiB
+    assert len(kept) == 3000
+
+
+def test_wall_clock_soak_measures_drift() -> None:
+    """On the wall clock the loop's grid is compared with CLOCK_REALTIME: absolute deadlines keep the
+    difference within a period or two whatever the lateness of single cycles."""
+    soak = _soak()
+    out = soak.run(_args(clock="wall", cycles=1500))
+    d = out["drift"]
+    assert out["clock"] == "wall" and d["judged"] is True
+    assert "drift vs wall clock" not in out["failed"], out
+    assert abs(d["wall_minus_grid_ms"]) <= 10.0
+    assert out["cycles"] == 1500 and d["daemon_cycles"] == d["emulator_cycles"] == 1500
+    assert d["last_k"] == 1499 + d["overruns"]  # skipped deadlines advance the grid, not the count
+
+
+def test_a_drifting_time_base_fails_the_wall_clock_soak(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop's clock running 2 % slow (a wrong period, a clock that is not real time): over 1500 periods the
+    grid falls ≈ 30 ms behind the wall clock, and the soak fails on it."""
+    from rmtc_hil.edge import loop as loop_mod
+
+    soak = _soak()
+    init = loop_mod.MonotonicClock.__init__
+
+    def slow_init(self: loop_mod.MonotonicClock, *a: object, **kw: object) -> None:
+        init(self, *a, **kw)  # type: ignore[arg-type]
+        t0 = time.monotonic_ns()
+        self._now = lambda: t0 + int((time.monotonic_ns() - t0) * 0.98)  # type: ignore[method-assign]
+
+    monkeypatch.setattr(loop_mod.MonotonicClock, "__init__", slow_init)
+    out = soak.run(_args(clock="wall", cycles=1500))
+    assert "drift vs wall clock" in out["failed"], out["drift"]
+    # 2 % of the grid time between the first and the last cycle: ≈ 30.6 ms for 1499 periods, more when a
+    # loaded machine makes the loop skip deadlines (the grid then spans more periods than cycles ran)
+    grid_ms = out["drift"]["last_k"] * 1.0
+    assert out["drift"]["wall_minus_grid_ms"] == pytest.approx(0.02 / 0.98 * grid_ms, rel=0.25)

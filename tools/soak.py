@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
-"""Soak: the daemon against the in-process emulator, in lockstep on a simulated clock, for N cycles.
+"""Soak: the daemon against the in-process emulator, in lockstep, for N cycles, on a simulated or the wall clock.
 
     .venv/bin/python tools/soak.py [--cycles 3600000] [--config configs/demo.yaml] [--sink null|memory]
                                    [--seed 1] [--range -0.05 0.05] [--tracemalloc] [--progress]
+                                   [--clock sim|wall] [--max-rss-growth-mib 1.0] [--max-drift-ms 10]
 
 The composition root builds the system exactly as ``rmtc-hil demo`` does (``build_system(cfg,
 clock=SimClock(...), realtime=False, sink=...)``: CiA 402 dual stage, rmtc-ff + NMC, emulator in the
@@ -10,11 +11,22 @@ loop's thread), then the loop runs N cycles (default 3.6 M = one hour of loop ti
 a feeder keeps the move queue supplied with seeded random point-to-point moves (uniform in
 ``--range``; the next one is queued whenever the script runs dry). Prints one JSON object:
 cycles, moves completed/settled, settle-time statistics, faults, max following error, RSS at
-start / every 10 % / end, Python heap (tracemalloc, optional) and the drift checks:
+start / every 10 % / end, Python heap (tracemalloc, optional), and ``ok`` with the list of the
+checks that failed (``failed``):
 
-* the SimClock's deadlines are exact integers: elapsed simulated time must equal N·T exactly, the
-  loop's last k must be N − 1 with zero overruns, the daemon and the emulator must each have run
-  exactly N cycles (the plant advanced N periods: its float time N·T up to summation rounding).
+* memory: RSS growth from the first 10 % checkpoint to the end at most ``--max-rss-growth-mib``
+  (the move history and the rings are full by then; a leak of a few hundred bytes per cycle fails
+  a 3000-cycle run, 32 B per move fails the hour);
+* drift, measured against the wall clock (``time.time_ns``, CLOCK_REALTIME, a clock the loop does not
+  use): the wall time between the first and the last cycle minus the loop's grid time between them
+  (k_last − k_first)·T, at most ``--max-drift-ms``. Only ``--clock wall`` runs the loop on real time,
+  so only there can it measure drift (a loop that scheduled "now + period", or lost count of skipped
+  deadlines, fails it); on the simulated clock the figure is reported and not judged (wall time
+  has nothing to do with simulated time there);
+* counts: the daemon and the emulator each ran exactly N cycles, the loop's grid advanced N + overruns
+  periods; on the simulated clock also elapsed simulated time = N·T exactly and zero overruns
+  (consistency of the lockstep, not drift: a SimClock cannot drift). On the wall clock overruns are
+  reported (they depend on the machine's load: docs/testing.md) and judged only with ``--max-overruns``.
 
 The clock: the SimClock starts at the real monotonic time after start-up, and the transport stamps
 frames with the same SimClock, so the drives' heartbeat supervision and the supervisor's frame ages
@@ -97,6 +109,11 @@ class Soak:
         self.settle_max = 0.0
         self._seen_completed = 0
         self.t_wall0 = time.perf_counter()
+        #: (k, CLOCK_REALTIME ns) of the first and the latest cycle: the drift measurement
+        self.first_k: int | None = None
+        self.first_wall_ns = 0
+        self.last_k = 0
+        self.last_wall_ns = 0
 
     def feed(self) -> None:
         d = self.daemon
@@ -115,6 +132,10 @@ class Soak:
                 self.settle_max = max(self.settle_max, ts)
 
     def __call__(self, k: int, now_ns: int) -> None:
+        wall = time.time_ns()
+        if self.first_k is None:
+            self.first_k, self.first_wall_ns = k, wall
+        self.last_k, self.last_wall_ns = k, wall
         self.feed()
         self.body(k, now_ns)
         self.emu_cycle = self.emulator.cycle
@@ -159,7 +180,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         tracemalloc.start(args.trace_frames)
     gc.collect()
     rss_start = rss_bytes()
-    clock = SimClock(start_ns=time.monotonic_ns())
+    clock = SimClock(start_ns=time.monotonic_ns()) if args.clock == "sim" else None  # None: the config's pacing
     t_build = time.perf_counter()
     with build_system(cfg, clock=clock, sink=sink, realtime=False, source="soak") as system:
         build_s = time.perf_counter() - t_build
@@ -176,11 +197,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         rss_loop0 = rss_bytes()
         if args.tracemalloc:
             soak.snapshots.append(tracemalloc.take_snapshot())
-        t_clock0 = clock.now_ns()
+        t_clock0 = system.loop.clock.now_ns()
         t0 = time.perf_counter()
         result = system.run(max_cycles=args.cycles, handle_signals=True)
         wall_s = time.perf_counter() - t0
-        t_clock1 = clock.now_ns()
+        t_clock1 = system.loop.clock.now_ns()
+        timing = system.loop.stats.summary()
         summary = d.summary()
         supervisor = d.supervisor
         emu_cycles = soak.emu_cycle - emu_cycle0
@@ -197,6 +219,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cps = soak.checkpoints
     rss_series = [round(rss_start / 2**20, 2), round(rss_loop0 / 2**20, 2)] + [c["rss_mib"] for c in cps]
     loop_rss = [c["rss_mib"] for c in cps]
+    growth = round(loop_rss[-1] - loop_rss[0], 2) if loop_rss else None
+    sim = args.clock == "sim"
+    if soak.first_k is not None and soak.last_k > soak.first_k:
+        drift_ns: int | None = (soak.last_wall_ns - soak.first_wall_ns) - (soak.last_k - soak.first_k) * period_ns
+    else:
+        drift_ns = None
     out: dict[str, Any] = {
         "config": str(args.config),
         "cycles": n,
@@ -219,9 +247,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "max_following_error_m": summary["max_following_error_m"],
         "emulator": {k: emu_summary[k] for k in ("rx_frames", "tx_frames", "tx_errors", "faults",
                                                    "heartbeat_timeouts")},
+        "clock": args.clock,
         "drift": {
             "period_ns": period_ns,
-            "elapsed_sim_ns": elapsed_ns,
+            "wall_minus_grid_ms": None if drift_ns is None else round(drift_ns / 1e6, 3),
+            "judged": not sim,
+            "max_ms": args.max_drift_ms,
+            "elapsed_sim_ns" if sim else "elapsed_clock_ns": elapsed_ns,
             "expected_ns": n * period_ns,
             "exact": elapsed_ns == n * period_ns,
             "last_k": result.last_k,
@@ -235,22 +267,35 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "loop_start": rss_series[1],
             "every_10pct": loop_rss,
             "end": round(rss_end / 2**20, 2),
-            "growth_10pct_to_end_mib": round(loop_rss[-1] - loop_rss[0], 2) if loop_rss else None,
+            "growth_10pct_to_end_mib": growth,
+            "max_growth_mib": args.max_rss_growth_mib,
             "max_rss_mib": round(max_rss_bytes() / 2**20, 2),
         },
         "gc_objects": [c["gc_objects"] for c in cps],
         "telemetry": {"sink": args.sink, "dropped": getattr(sink, "dropped", None),
                       "cycles_logged": getattr(sink, "cycles", None)},
         "loop_max_late_s": stats.max_late_s,
+        "lateness_p99_s": timing.get("lateness_p99_s"),
+        "overrun_episodes": stats.overrun_episodes,
     }
     if args.tracemalloc and len(soak.snapshots) >= 3:
         out["py_heap_mib"] = [c.get("py_heap_mib") for c in cps]
         out["tracemalloc_growth_10pct_to_end"] = _top_growth(soak.snapshots[1], soak.snapshots[-1])
-    out["ok"] = bool(
-        out["drift"]["exact"] and result.overruns == 0 and result.last_k == n - 1 and d.cycles == n
-        and emu_cycles == n and summary["faults"] == 0 and mode is Mode.ENABLED and n == args.cycles
-        and summary["moves_settled"] == summary["moves_completed"] and summary["moves_completed"] > 0
-    )
+    checks = {
+        "cycles run": n == args.cycles and d.cycles == n and emu_cycles == n,
+        "grid advanced cycles + overruns": result.last_k == n - 1 + result.overruns,
+        "no fault": summary["faults"] == 0 and mode is Mode.ENABLED,
+        "moves settled": summary["moves_settled"] == summary["moves_completed"] and summary["moves_completed"] > 0,
+        "rss growth": growth is not None and growth <= args.max_rss_growth_mib,
+    }
+    if sim:
+        checks["simulated time exact"] = elapsed_ns == n * period_ns and result.overruns == 0
+    else:
+        checks["drift vs wall clock"] = drift_ns is not None and abs(drift_ns) <= args.max_drift_ms * 1e6
+        if args.max_overruns is not None:
+            checks["overruns"] = result.overruns <= args.max_overruns
+    out["failed"] = [name for name, ok in checks.items() if not ok]
+    out["ok"] = not out["failed"]
     return out
 
 
@@ -266,6 +311,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracemalloc", action="store_true", help="Python heap snapshots; top growth 10%% -> end")
     p.add_argument("--trace-frames", type=int, default=1, help="tracemalloc: frames per allocation traceback")
     p.add_argument("--progress", action="store_true", help="each 10%% checkpoint as a JSON line on stderr")
+    p.add_argument("--clock", choices=("sim", "wall"), default="sim",
+                   help="sim: lockstep on a simulated clock, as fast as the machine goes (default); wall: the "
+                        "config's real-time pacing, N cycles take N periods")
+    p.add_argument("--max-rss-growth-mib", type=float, default=1.0,
+                   help="fail if RSS grows more than this from the 10%% checkpoint to the end (default 1.0)")
+    p.add_argument("--max-drift-ms", type=float, default=10.0,
+                   help="--clock wall: fail if wall time minus grid time exceeds this (default 10 ms)")
+    p.add_argument("--max-overruns", type=int, default=None,
+                   help="--clock wall: fail on more skipped deadlines than this (default: report only)")
     p.add_argument("--out", help="also write the JSON here")
     args = p.parse_args(argv)
     if args.cycles < 10:
