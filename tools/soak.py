@@ -15,8 +15,8 @@ start / every 10 % / end, Python heap (tracemalloc, optional), and ``ok`` with t
 checks that failed (``failed``):
 
 * memory: RSS growth from the first 10 % checkpoint to the end at most ``--max-rss-growth-mib``
-  (the move history and the rings are full by then; a leak of a few hundred bytes per cycle fails
-  a 3000-cycle run, 32 B per move fails the hour);
+  (default 1 MiB: about 390 B per cycle over a 3000-cycle run, 0.3 B per cycle or 49 B per move over
+  the hour; smaller leaks show in the reported series, not in the verdict);
 * drift, measured against the wall clock (``time.time_ns``, CLOCK_REALTIME, a clock the loop does not
   use): the wall time between the first and the last cycle minus the loop's grid time between them
   (k_last − k_first)·T, at most ``--max-drift-ms``. Only ``--clock wall`` runs the loop on real time,
@@ -67,6 +67,20 @@ def rss_bytes() -> int:
     """Current resident set size (/proc/self/statm, field 2)."""
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * PAGE
+
+
+def machine() -> dict[str, Any]:
+    """Where the run was made: a real-time run's lateness and overruns depend on it and on the load."""
+    import platform
+
+    cpu = platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpus": os.cpu_count(), "system": f"{platform.system()} {platform.release()}",
+            "python": platform.python_version(), "loadavg_1min": round(os.getloadavg()[0], 2)}
 
 
 def max_rss_bytes() -> int:
@@ -180,6 +194,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         tracemalloc.start(args.trace_frames)
     gc.collect()
     rss_start = rss_bytes()
+    machine_start = machine()
     clock = SimClock(start_ns=time.monotonic_ns()) if args.clock == "sim" else None  # None: the config's pacing
     t_build = time.perf_counter()
     with build_system(cfg, clock=clock, sink=sink, realtime=False, source="soak") as system:
@@ -227,6 +242,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         drift_ns = None
     out: dict[str, Any] = {
         "config": str(args.config),
+        "seed": args.seed,
+        "range_m": list(args.range),
+        "machine": {**machine_start, "loadavg_1min_end": round(os.getloadavg()[0], 2)},
         "cycles": n,
         "loop_time_s": n * cfg.loop.period_s,
         "wall_s": round(wall_s, 1),
