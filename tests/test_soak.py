@@ -37,8 +37,8 @@ def test_short_soak_is_exact_and_fault_free() -> None:
     out = soak.run(_args())
     assert out["ok"] is True and out["failed"] == []
     assert out["clock"] == "sim" and out["drift"]["judged"] is False  # a simulated clock cannot drift
-    growth = out["rss_mib"]["growth_10pct_to_end_mib"]
-    assert growth is not None and growth <= 1.0  # measured: 0.0–0.1 MiB over these 2700 cycles
+    growth = out["rss_mib"]["growth_50pct_to_end_mib"]
+    assert growth is not None and growth <= 1.0  # judged on the second half of the run
     assert out["cycles"] == 3000 and out["stop_reason"] == "3000 cycles done"
     d = out["drift"]
     assert d["exact"] and d["elapsed_sim_ns"] == 3000 * 1_000_000 and d["overruns"] == 0
@@ -66,7 +66,7 @@ def test_sim_stamp_follows_the_sim_clock_and_never_decreases() -> None:
 
 
 def test_a_leak_fails_the_soak(monkeypatch: pytest.MonkeyPatch) -> None:
-    """RSS growth is part of pass/fail: 2 KiB kept per cycle (about 5 MiB over the run) fails it."""
+    """RSS growth is part of pass/fail: 2 KiB kept per cycle (about 3 MiB over the second half) fails it."""
     soak = _soak()
     kept: list[bytes] = []
     feed = soak.Soak.feed
@@ -78,7 +78,7 @@ def test_a_leak_fails_the_soak(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(soak.Soak, "feed", leaky_feed)
     out = soak.run(_args())
     assert out["ok"] is False and out["failed"] == ["rss growth"], out["failed"]
-    assert out["rss_mib"]["growth_10pct_to_end_mib"] > 4.0  # 2700 cycles × 2 KiB after the 10 % point ≈ 5.3 MiB
+    assert out["rss_mib"]["growth_50pct_to_end_mib"] > 2.0  # 1500 cycles × 2 KiB after the 50 % point ≈ 2.9 MiB
     assert len(kept) == 3000
 
 

@@ -14,9 +14,11 @@ cycles, moves completed/settled, settle-time statistics, faults, max following e
 start / every 10 % / end, Python heap (tracemalloc, optional), and ``ok`` with the list of the
 checks that failed (``failed``):
 
-* memory: RSS growth from the first 10 % checkpoint to the end at most ``--max-rss-growth-mib``
-  (default 1 MiB: about 390 B per cycle over a 3000-cycle run, 0.3 B per cycle or 49 B per move over
-  the hour; smaller leaks show in the reported series, not in the verdict);
+* memory: RSS growth over the second half of the run (the 50 % checkpoint to the end) at most
+  ``--max-rss-growth-mib`` (default 1 MiB: about 700 B per cycle over a 3000-cycle run, 0.6 B per cycle
+  or 100 B per move over the hour; smaller leaks show in the reported series, not in the verdict). The
+  first half is warm-up: the move history (256 records) fills after about 43 000 cycles at the default
+  range, and a 60 000-cycle run grew 0.7–0.9 MiB from its 10 % point, 0.2–0.4 MiB over its second half;
 * drift, measured against the wall clock (``time.time_ns``, CLOCK_REALTIME, a clock the loop does not
   use): the wall time between the first and the last cycle minus the loop's grid time between them
   (k_last − k_first)·T, at most ``--max-drift-ms``. Only ``--clock wall`` runs the loop on real time,
@@ -235,6 +237,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     rss_series = [round(rss_start / 2**20, 2), round(rss_loop0 / 2**20, 2)] + [c["rss_mib"] for c in cps]
     loop_rss = [c["rss_mib"] for c in cps]
     growth = round(loop_rss[-1] - loop_rss[0], 2) if loop_rss else None
+    half = len(loop_rss) // 2 - 1  # the 50 % checkpoint (index 4 of 10)
+    growth_half = round(loop_rss[-1] - loop_rss[half], 2) if len(loop_rss) >= 2 else None
     sim = args.clock == "sim"
     if soak.first_k is not None and soak.last_k > soak.first_k:
         drift_ns: int | None = (soak.last_wall_ns - soak.first_wall_ns) - (soak.last_k - soak.first_k) * period_ns
@@ -286,7 +290,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "every_10pct": loop_rss,
             "end": round(rss_end / 2**20, 2),
             "growth_10pct_to_end_mib": growth,
-            "max_growth_mib": args.max_rss_growth_mib,
+            "growth_50pct_to_end_mib": growth_half,
+            "max_growth_mib": args.max_rss_growth_mib,  #: judged on the second half
             "max_rss_mib": round(max_rss_bytes() / 2**20, 2),
         },
         "gc_objects": [c["gc_objects"] for c in cps],
@@ -304,7 +309,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "grid advanced cycles + overruns": result.last_k == n - 1 + result.overruns,
         "no fault": summary["faults"] == 0 and mode is Mode.ENABLED,
         "moves settled": summary["moves_settled"] == summary["moves_completed"] and summary["moves_completed"] > 0,
-        "rss growth": growth is not None and growth <= args.max_rss_growth_mib,
+        "rss growth": growth_half is not None and growth_half <= args.max_rss_growth_mib,
     }
     if sim:
         checks["simulated time exact"] = elapsed_ns == n * period_ns and result.overruns == 0
@@ -333,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="sim: lockstep on a simulated clock, as fast as the machine goes (default); wall: the "
                         "config's real-time pacing, N cycles take N periods")
     p.add_argument("--max-rss-growth-mib", type=float, default=1.0,
-                   help="fail if RSS grows more than this from the 10%% checkpoint to the end (default 1.0)")
+                   help="fail if RSS grows more than this over the second half of the run (default 1.0)")
     p.add_argument("--max-drift-ms", type=float, default=10.0,
                    help="--clock wall: fail if wall time minus grid time exceeds this (default 10 ms)")
     p.add_argument("--max-overruns", type=int, default=None,
