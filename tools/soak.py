@@ -18,7 +18,7 @@ checks that failed (``failed``):
   ``--max-rss-growth-mib`` (default 1 MiB: about 700 B per cycle over a 3000-cycle run, 0.6 B per cycle
   or 100 B per move over the hour; smaller leaks show in the reported series, not in the verdict). The
   first half is warm-up: the move history (256 records) fills after about 43 000 cycles at the default
-  range, and a 60 000-cycle run grew 0.7–0.9 MiB from its 10 % point, 0.2–0.4 MiB over its second half;
+  range, and three 60 000-cycle runs grew 0.7–1.0 MiB from their 10 % point, 0.2–0.5 MiB over their second half;
 * drift, measured against the wall clock (``time.time_ns``, CLOCK_REALTIME, a clock the loop does not
   use): the wall time between the first and the last cycle minus the loop's grid time between them
   (k_last − k_first)·T, at most ``--max-drift-ms``. Only ``--clock wall`` runs the loop on real time,
