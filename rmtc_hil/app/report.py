@@ -3,6 +3,9 @@
 Pure: :func:`build_report` runs the simulations (numpy, no I/O), :func:`figures` builds the
 matplotlib figures (not written), :func:`render_markdown` renders the report text that links the
 figures by relative file name. ``rmtc-hil reproduce`` (:mod:`rmtc_hil.app.reproduce`) writes them.
+Every number in the text is computed from the run's scenarios and results (tests/test_reproduce.py
+compares the committed copy with a rerun); the one exception, the line naming the machine and the
+library versions, comes from :func:`environment` (which reads them, and /proc/cpuinfo).
 
 Scenarios come from the core (:func:`~rmtc_hil.core.sim.paper_case`,
 :func:`~rmtc_hil.core.sim.paper_dual_case3`); the shipped configs in configs/paper/ are tested to
