@@ -221,7 +221,8 @@ def render(d: DelayData) -> list[str]:
           f"(q_order {g4.q_order}: {q_text(g4.q_gain, g4.q_pole, g4.q_order)}) rolls that feedback off and "
           "cancels the observer's own lag, so the loop reaches a higher bandwidth (docs/drive-timing.md).")
     else:
-        add(f"**Not met**: the paper's law made delay-aware does not hold ±10 µm in case 4 at one period of delay "
+        add(f"**Not met**: the paper's law made delay-aware does not hold ±{band_um:g} µm in case 4 at one period "
+          "of delay "
           f"({st4.count}/{len(s4.seeds)} seeds settle; its error over the last {RESIDUAL_WINDOW_S:g} s reaches "
           f"{resid:.1f} µm, worst seed).")
     add("")

@@ -681,10 +681,6 @@ def _q1(g: ControllerGains) -> str:
     return f"{g.q_gain:g}/(1 − {g.q_pole:g} z⁻¹)"
 
 
-def _pct(x: float) -> str:
-    return f"{x * 100:.1f} %"
-
-
 def environment() -> dict[str, str]:
     """Where the run was made: the numbers are seeded (the same on any machine up to floating-point
     rounding); this says which machine and library versions produced the committed copy."""
@@ -911,7 +907,7 @@ def render_markdown(rep: Report, env: dict[str, str] | None = None) -> str:
       "`reference-minus-estimate` cuts the paper law's overshoot but costs `rmtc-ff` tracking accuracy (its "
       "feed-forward already supplies the reference motion, and ẏ_d − x2 then carries the filter's lag as an "
       "error). A one-sample input delay, which the daemon has (it writes u(k) at the next tick) and the paper's "
-      "simulation does not, degrades every law at the paper's gains: `rmtc-ff` settles to ±10 µm in "
+      f"simulation does not, degrades every law at the paper's gains: `rmtc-ff` settles to ±{band_um:g} µm in "
       f"{d1['settle_time_s'].count}/{n} runs in case 3 and {d1_4['settle_time_s'].count}/{n} in case 4. The "
       "paper's gains and Q were chosen for no computation delay; the delay-aware observers only keep the "
       "compensation consistent, they do not retune the loop. Section 6 has the delay-aware law and the "
