@@ -207,6 +207,8 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
               "rmtc-hil bench --seconds 10 --sink rerun"),
     "configs": ("rmtc-hil configs list",
                 "rmtc-hil configs show paper/case3"),
+    "tune": ("rmtc-hil tune plants/paper-dual --out tuned",
+             "rmtc-hil tune plants/paper-dual --drive-timing cia402-sync --seeds 4 --json"),
     "check": ("rmtc-hil check demo",
               "rmtc-hil check rig/cia402-can0 --pulse --json"),
 }
