@@ -66,20 +66,31 @@ def test_sim_stamp_follows_the_sim_clock_and_never_decreases() -> None:
 
 
 def test_a_leak_fails_the_soak(monkeypatch: pytest.MonkeyPatch) -> None:
-    """RSS growth is part of pass/fail: 2 KiB kept per cycle (about 3 MiB over the second half) fails it."""
+    """RSS growth is part of pass/fail: 4 KiB of fresh pages kept per cycle (about 6 MiB over the second
+    half) fails it. The pages are anonymous mappings, written to: a leak the malloc arena cannot serve
+    from memory that earlier tests of this process freed (a bytes() leak could, and then RSS is flat)."""
+    import mmap
+
     soak = _soak()
-    kept: list[bytes] = []
+    kept: list[mmap.mmap] = []
     feed = soak.Soak.feed
 
     def leaky_feed(self: object) -> None:
-        kept.append(bytes(2048))
+        page = mmap.mmap(-1, mmap.PAGESIZE)
+        page[0] = 1  # touched: resident
+        kept.append(page)
         feed(self)
 
     monkeypatch.setattr(soak.Soak, "feed", leaky_feed)
-    out = soak.run(_args())
-    assert out["ok"] is False and out["failed"] == ["rss growth"], out["failed"]
-    assert out["rss_mib"]["growth_50pct_to_end_mib"] > 2.0  # 1500 cycles × 2 KiB after the 50 % point ≈ 2.9 MiB
-    assert len(kept) == 3000
+    try:
+        out = soak.run(_args())
+        assert out["ok"] is False and out["failed"] == ["rss growth"], out["failed"]
+        # 1500 cycles × one page after the 50 % point ≈ 5.9 MiB with 4 KiB pages
+        assert out["rss_mib"]["growth_50pct_to_end_mib"] > 1500 * mmap.PAGESIZE / 2**20 * 0.8
+        assert len(kept) == 3000
+    finally:
+        for page in kept:
+            page.close()
 
 
 def test_wall_clock_soak_measures_drift() -> None:
