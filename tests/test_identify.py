@@ -133,9 +133,14 @@ def test_noise_free_fit_is_exact_and_naive_zoh_is_biased() -> None:
 def test_input_delay_is_accounted_for() -> None:
     rec = _experiment(COARSE, COARSE_NOMINAL, COARSE_LIMITS, noise_m=0.0, count_m=0.0, delay_s=0.4e-3, seconds=10)
     ok = fit_stage(rec, FitOptions(input_delay_s=0.4e-3))
-    ignored = fit_stage(rec)
+    with pytest.warns(IdentificationWarning, match="not white"):  # a wrong delay leaves structure behind
+        ignored = fit_stage(rec, FitOptions(input_delay_s=0.0))
+    estimated = fit_stage(rec)  # the default: the delay is estimated with the parameters
     assert np.abs(_estimate(ok) / _truth(COARSE) - 1).max() < 1e-5
-    assert np.abs(_estimate(ignored) / _truth(COARSE) - 1).max() > 1e-2
+    assert np.abs(_estimate(ignored) / _truth(COARSE) - 1).max() > 2e-3
+    assert estimated.input_delay_estimated and not ok.input_delay_estimated
+    assert estimated.input_delay_s == pytest.approx(0.4e-3, abs=1e-3 * T)
+    assert np.abs(_estimate(estimated) / _truth(COARSE) - 1).max() < 1e-5
 
 
 # ------------------------------------------------------------------------ accuracy with noise

@@ -31,7 +31,7 @@ from __future__ import annotations
 import enum
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,6 +43,7 @@ from rmtc_hil.errors import IdentificationError
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
 
 PARAM_NAMES: tuple[str, ...] = ("h", "c", "coulomb_pos_v", "coulomb_neg_v")
 Z95 = 1.959963984540054
@@ -65,7 +66,7 @@ class FitOptions:
     filter_order: int = 3  #: m of the cos²ᵐ kernel (h and its first 2m−1 derivatives vanish at ±W)
     velocity_threshold_mps: float | None = None  #: |ẏ| below this is "not clearly moving" (None: auto)
     zoh: ZohMode = ZohMode.EXACT
-    input_delay_s: float = 0.0  #: u_k acts over [t_k + d, t_{k+1} + d); 0 <= d < 2 periods
+    input_delay_s: float | None = None  #: u_k acts over [t_k + d, t_{k+1} + d); 0 <= d < 2 periods; None: estimate d
     u_limit_v: float | None = None  #: the saturation level of u, if known (else inferred from the data)
     min_duration_s: float = 2.0
     max_saturated_fraction: float = 0.5  #: more samples than this at ±u_limit: "saturated"
@@ -73,6 +74,14 @@ class FitOptions:
     warn_relative_ci: float = 0.05  #: warn when a friction 95 % half-width exceeds this fraction ...
     warn_absolute_ci_v: float = 0.005  #: ... and this many volts
     warn_vif: float = 50.0  #: warn when a friction column's variance inflation factor exceeds this
+    warn_relative_ci_dynamics: float = 0.02  #: warn when the 95 % half-width of H or c exceeds this fraction
+    min_segment_s: float | None = None  #: shortest one-way stretch the output-error fit uses (None: 5·W)
+    min_fit_percent: float = 50.0  #: validation position fit below this: refused (unless forced)
+    max_period_s: float = 0.1  #: a sample period above this: t is not in seconds (ms?)
+    max_span_m: float = 2.0  #: a position span above this: y is not in metres (µm, mm?)
+    max_noise_m: float = 1e-4  #: an encoder noise above this: y is not in metres, or not a position
+    diagnostic_t: float = 6.0  #: |t| of a residual-diagnostic term above this: flagged
+    diagnostic_share: float = 0.02  #: ... when the term also explains this fraction of the input's rms
 
     def __post_init__(self) -> None:
         if not self.filter_half_width_s > 0:
@@ -81,7 +90,7 @@ class FitOptions:
             raise ValueError(f"filter_order: expected 1..8, got {self.filter_order}")
         if self.velocity_threshold_mps is not None and not self.velocity_threshold_mps > 0:
             raise ValueError(f"velocity_threshold_mps: expected > 0, got {self.velocity_threshold_mps}")
-        if not self.input_delay_s >= 0:
+        if self.input_delay_s is not None and not self.input_delay_s >= 0:
             raise ValueError(f"input_delay_s: expected >= 0, got {self.input_delay_s}")
         if self.u_limit_v is not None and not self.u_limit_v > 0:
             raise ValueError(f"u_limit_v: expected > 0, got {self.u_limit_v}")
@@ -220,8 +229,13 @@ class FilteredSignals:
     valid: BoolArray  #: the kernel support lies inside the record
 
 
-def filter_signals(rec: StageRecording, options: FitOptions | None = None) -> FilteredSignals:
+def filter_signals(
+    rec: StageRecording, options: FitOptions | None = None, delay_s: float | None = None
+) -> FilteredSignals:
+    """The kernel-filtered signals; u is held from t_k + ``delay_s`` (default: the options' delay, else 0)."""
     opt = options or FitOptions()
+    if delay_s is None:
+        delay_s = opt.input_delay_s or 0.0
     T = rec.period_s
     ker = Kernel.build(opt.filter_half_width_s, opt.filter_order)
     n = ker.half_samples(T)
@@ -231,7 +245,7 @@ def filter_signals(rec: StageRecording, options: FitOptions | None = None) -> Fi
     v = _apply(ker.taps(T, 1), y, -n)
     acc = _apply(ker.taps(T, 2), y, -n)
     if opt.zoh is ZohMode.EXACT:
-        wu, m0 = ker.hold_taps(T, opt.input_delay_s)
+        wu, m0 = ker.hold_taps(T, delay_s)
     else:
         wu, m0 = ker.taps(T, 0), -n
     us = _apply(wu, rec.u_v, m0)
@@ -265,6 +279,10 @@ class FitResult:
     duration_s: float
     options: FitOptions
     warnings: tuple[str, ...] = ()
+    input_delay_s: float = 0.0  #: the input delay used (estimated unless the options give it)
+    input_delay_ci95_s: float = 0.0  #: its 95 % half-width (0 when given)
+    input_delay_estimated: bool = False
+    diagnostics: Diagnostics | None = None
 
     @property
     def a(self) -> float:
@@ -299,7 +317,10 @@ class FitResult:
             "period_s": self.period_s,
             "duration_s": self.duration_s,
             "zoh": self.options.zoh.value,
-            "input_delay_s": self.options.input_delay_s,
+            "input_delay_s": self.input_delay_s,
+            "input_delay_ci95_s": self.input_delay_ci95_s,
+            "input_delay_estimated": self.input_delay_estimated,
+            "diagnostics": self.diagnostics.to_dict() if self.diagnostics is not None else {},
             "warnings": list(self.warnings),
         }
 
@@ -355,35 +376,63 @@ def _vif(X: FloatArray, col: int) -> float:
     return max(1.0, ss_tot / ss_res)
 
 
-def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResult:
-    """Least-squares fit of H, c, C⁺, C⁻ (raises :class:`IdentificationError` for unusable data)."""
+def _runs(mask: BoolArray) -> tuple[IntArray, IntArray]:
+    """Start and stop (exclusive) indices of the runs of True in ``mask``."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+
+
+def check_units(rec: StageRecording, options: FitOptions | None = None) -> float:
+    """Refuse a recording whose time is not in seconds or whose position is not in metres (one line
+    each, naming the likely unit); returns the encoder noise σ [m] estimated from the data."""
     opt = options or FitOptions()
+    name = rec.name
+    T = rec.period_s
+    if opt.max_period_s < T:
+        hint = " (ms?)" if 0.1 <= T <= 100 else ""
+        raise IdentificationError(
+            f"{name}: t: the sample period is {T:.6g} s, above {opt.max_period_s:g} s for a servo recording: "
+            f"is t in seconds{hint}? give t_s in seconds"
+        )
+    span = float(np.ptp(rec.y_m))
+    if span > opt.max_span_m:
+        raise IdentificationError(
+            f"{name}: y: the position spans {span:.6g} m, more than a positioner's travel ({opt.max_span_m:g} m): "
+            "is y in metres (µm? mm?)? give y_m in metres"
+        )
+    sigma = estimate_noise_std(rec.y_m)
+    if sigma > opt.max_noise_m:
+        raise IdentificationError(
+            f"{name}: y: the encoder noise comes out at {sigma:.3g} m (third difference), above {opt.max_noise_m:g} m: "
+            "is y in metres (µm? mm?)? give y_m in metres"
+        )
+    return sigma
+
+
+@dataclass(frozen=True)
+class _EquationError:
+    """The kernel (equation-error) fit: the starting point of the output-error fit, and its masks."""
+
+    theta: FloatArray  #: H, c, C⁺, C⁻
+    ci95: FloatArray
+    resid_rms_v: float
+    pos: BoolArray  #: usable samples moving in + (whole kernel support)
+    neg: BoolArray
+    v_sign: FloatArray  #: velocity from the short kernel (direction of motion)
+    v_thr: float
+    moving: BoolArray
+    sigma_n: float
+    vif: tuple[float, float]  #: of the two friction columns
+
+
+def _equation_error(rec: StageRecording, opt: FitOptions, delay_s: float) -> _EquationError:
+    """Least squares on the kernel-filtered equation (steps 1–4 of the module docstring)."""
     name = rec.name
     T = rec.period_s
     N = len(rec)
     ker = Kernel.build(opt.filter_half_width_s, opt.filter_order)
     n = ker.half_samples(T)
-    if opt.input_delay_s >= 2 * T:
-        raise IdentificationError(f"{name}: input delay {opt.input_delay_s} s: expected < 2 sample periods")
-    need = max(opt.min_duration_s, 10 * (2 * n + 1) * T)
-    if rec.duration_s < need:
-        raise IdentificationError(
-            f"{name}: too short: {rec.duration_s:.3g} s of data, need at least {need:.3g} s "
-            f"(≥ {opt.min_duration_s:g} s and 10 kernel widths)"
-        )
-
-    # Saturation: most of the samples at the limit carry no information about the plant.
-    u_abs = np.abs(rec.u_v)
-    u_lim = opt.u_limit_v if opt.u_limit_v is not None else float(u_abs.max())
-    if u_lim > 0.0:
-        sat = float(np.mean(u_abs >= u_lim * (1.0 - 1e-6)))
-        if sat > opt.max_saturated_fraction:
-            raise IdentificationError(
-                f"{name}: saturated: u is at its limit ±{u_lim:.4g} V on {100 * sat:.0f}% of the samples "
-                f"(at most {100 * opt.max_saturated_fraction:.0f}% allowed); reduce the excitation"
-            )
-
-    sig = filter_signals(rec, opt)
+    sig = filter_signals(rec, opt, delay_s)
     sigma_n = estimate_noise_std(rec.y_m)
 
     # Direction of motion, from a shorter kernel (its support is added to the erosion below).
@@ -406,13 +455,23 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
     neg = _eroded(moving & (v_sign < 0), radius) & sig.valid
     n_pos, n_neg = int(pos.sum()), int(neg.sum())
     min_dir = max(2 * n + 1, int(opt.min_direction_fraction * N))
-    for label, count in (("positive", n_pos), ("negative", n_neg)):
-        if count < min_dir:
+    for label, count, raw in (("positive", n_pos, moving & (v_sign > 0)), ("negative", n_neg, moving & (v_sign < 0))):
+        if count >= min_dir:
+            continue
+        starts, stops = _runs(raw)
+        longest = float((stops - starts).max()) * T if starts.size else 0.0
+        if raw.sum() >= min_dir:  # it does move that way, but never for long enough at a time
             raise IdentificationError(
-                f"{name}: velocity never reverses: only {count} usable samples moving in the {label} direction "
-                f"(need {min_dir}); Coulomb friction in that direction is unidentifiable — the excitation must "
-                "move both ways"
+                f"{name}: no one-way stretch is long enough: the longest moving in the {label} direction lasts "
+                f"{longest:.3g} s ({int(raw.sum())} samples in that direction in all), the fit needs stretches of "
+                f"at least {(2 * radius + 1) * T:.3g} s (the filter width plus the direction check) adding up to "
+                f"{min_dir * T:.3g} s; lengthen the sweeps or slow the reversals"
             )
+        raise IdentificationError(
+            f"{name}: velocity never reverses: only {count} usable samples moving in the {label} direction "
+            f"(need {min_dir}); Coulomb friction in that direction is unidentifiable — the excitation must "
+            "move both ways"
+        )
     use = pos | neg
 
     # Regression (columns scaled to unit rms for conditioning).
@@ -432,14 +491,272 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
     cov_s = _hac_covariance(Xs, resid, lags=2 * (n + ns) + 2)
     theta = theta_s / scale
     ci = Z95 * np.sqrt(np.diag(cov_s)) / scale
+    if theta[0] <= 0.0:
+        raise IdentificationError(
+            f"{name}: fitted H = {theta[0]:.4g} <= 0: no usable acceleration content in the data "
+            "(sweeps alone? add a multisine)"
+        )
+    vif = (_vif(Xs[use], 2), _vif(Xs[use], 3))
+    return _EquationError(
+        theta=theta, ci95=ci, resid_rms_v=float(np.sqrt(np.mean(resid[use] ** 2))), pos=pos, neg=neg,
+        v_sign=v_sign, v_thr=float(v_thr), moving=moving, sigma_n=sigma_n, vif=vif,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Output error on one-way stretches (step 6 of the module docstring)
+def _phi(a: float, s: FloatArray | float) -> FloatArray:
+    """(1 − e^{−a·s})/a (→ s as a → 0): the position a unit velocity leaves after s."""
+    s_arr = np.asarray(s, dtype=np.float64)
+    if a * float(np.max(s_arr, initial=0.0)) < 1e-8:
+        return s_arr - 0.5 * a * s_arr**2
+    out: FloatArray = -np.expm1(-a * s_arr) / a
+    return out
+
+
+def _psi(a: float, s: float) -> float:
+    """∫₀ˢ φ: the position a unit acceleration input leaves after s (→ s²/2 as a → 0)."""
+    x = a * s
+    if x < 1e-4:
+        return s * s * (0.5 - x / 6.0 + x * x / 24.0)
+    return (s - float(_phi(a, s))) / a
+
+
+def _zoh_response(a: float, T: float, delay_s: float) -> tuple[FloatArray, FloatArray]:
+    """(num, den) in z⁻¹ of the sampled position of ÿ + a·ẏ = w, w_k held over [t_k + d, t_{k+1} + d)."""
+    whole = math.floor(delay_s / T + 1e-12)
+    tau = delay_s - whole * T
+    e_t = math.exp(-a * T)
+    phi_t = float(_phi(a, T))
+
+    def num_of(g0: float, g1: float) -> FloatArray:
+        return np.array([0.0, g0, phi_t * g1 - e_t * g0])
+
+    late = num_of(_psi(a, T - tau), float(_phi(a, T - tau)))  # u_{k−whole} over [t_k + τ, t_{k+1})
+    if tau > 0.0:
+        rest = T - tau
+        early_g = (_psi(a, tau) + float(_phi(a, rest)) * float(_phi(a, tau)), math.exp(-a * rest) * float(_phi(a, tau)))
+        early = num_of(*early_g)  # u_{k−whole−1} over [t_k, t_k + τ)
+    else:
+        early = np.zeros(3)
+    num = np.zeros(whole + 4)
+    num[whole : whole + 3] += late
+    num[whole + 1 : whole + 4] += early
+    return num, np.array([1.0, -(1.0 + e_t), e_t])
+
+
+@dataclass
+class _OutputError:
+    """y on one-way stretches = b·(response to u − C⁺·[moving +] + C⁻·[moving −]) + a free response per
+    stretch (y₀ + v₀·φ(t − t₀), two nuisance parameters each, projected out)."""
+
+    u: FloatArray
+    y: FloatArray
+    T: float
+    idx: IntArray  #: the samples used (sorted)
+    seg: IntArray  #: their stretch number
+    tau: FloatArray  #: their time since the stretch's first sample
+    ind_pos: FloatArray  #: 1 on the periods of the stretches moving +
+    ind_neg: FloatArray
+    n_seg: int
+    starts: IntArray  #: the position in idx where each stretch begins
+
+    def response(self, w: FloatArray, a: float, delay_s: float) -> FloatArray:
+        from scipy.signal import lfilter
+
+        if delay_s < 0.0:  # u_k acts before t_k (recorded late): u_{k+1} acts from t_k + d + T
+            w = np.append(w[1:], w[-1])
+            delay_s += self.T
+        num, den = _zoh_response(a, self.T, delay_s)
+        out: FloatArray = lfilter(num, den, w)
+        return out
+
+    def project(self, cols: FloatArray, a: float) -> FloatArray:
+        """Remove each stretch's free response (least squares on 1, φ(τ)) from the columns (on idx)."""
+        ph = _phi(a, self.tau)
+        starts = self.starts
+        g11 = np.diff(np.append(starts, len(ph))).astype(np.float64)
+        g12 = np.add.reduceat(ph, starts)
+        g22 = np.add.reduceat(ph * ph, starts)
+        det = g11 * g22 - g12 * g12
+        s0 = np.add.reduceat(cols, starts, axis=0)
+        s1 = np.add.reduceat(cols * ph[:, None], starts, axis=0)
+        alpha = (g22[:, None] * s0 - g12[:, None] * s1) / det[:, None]
+        beta = (g11[:, None] * s1 - g12[:, None] * s0) / det[:, None]
+        out: FloatArray = cols - alpha[self.seg] - beta[self.seg] * ph[:, None]
+        return out
+
+    def columns(self, a: float, delay_s: float, extra: FloatArray | None = None) -> FloatArray:
+        """Projected [y, response to u, −response to [moving +], response to [moving −], extra ...]."""
+        c = [
+            self.y,
+            self.response(self.u, a, delay_s),
+            -self.response(self.ind_pos, a, 0.0),
+            self.response(self.ind_neg, a, 0.0),
+        ]
+        if extra is not None:
+            c += [self.response(extra[:, j], a, 0.0) for j in range(extra.shape[1])]
+        full = np.column_stack(c)[self.idx]
+        y0 = full[:, :1].mean()
+        full[:, 0] -= y0
+        return self.project(full, a)
+
+    def solve(self, a: float, delay_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Linear parameters [b, b·C⁺, b·C⁻], their projected columns and the residual, at (a, d)."""
+        cols = self.columns(a, delay_s)
+        A = cols[:, 1:]
+        p = np.asarray(np.linalg.lstsq(A, cols[:, 0], rcond=None)[0], dtype=np.float64)
+        return p, A, cols[:, 0] - A @ p
+
+
+def _one_way_stretches(
+    ee: _EquationError, margin: int, min_len: int
+) -> tuple[list[tuple[int, int, int]], int]:
+    """(start, stop, direction) of the stretches with one sign of velocity throughout (``margin``
+    samples inside the runs where |v| > threshold), at least ``min_len`` samples long."""
+    out: list[tuple[int, int, int]] = []
+    longest = 0
+    for direction, raw in ((1, ee.moving & (ee.v_sign > 0)), (-1, ee.moving & (ee.v_sign < 0))):
+        starts, stops = _runs(raw)
+        for a0, b0 in zip(starts, stops, strict=True):
+            lo, hi = int(a0) + margin, int(b0) - margin
+            longest = max(longest, hi - lo)
+            if hi - lo >= min_len:
+                out.append((lo, hi, direction))
+    out.sort()
+    return out, longest
+
+
+def _sandwich(J: FloatArray, r: FloatArray, lags: int) -> FloatArray:
+    """Newey–West covariance of a least-squares estimate with Jacobian J and residual r."""
+    scale = np.sqrt((J**2).mean(axis=0))
+    scale[scale == 0] = 1.0
+    Js = J / scale
+    cov = _hac_covariance(Js, r, lags)
+    out: FloatArray = cov / np.outer(scale, scale)
+    return out
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """Residual checks of the output-error fit (terms the model lacks, whiteness)."""
+
+    spring_v_per_m: float  #: a force k·y the residual asks for (u volts per metre)
+    spring_t: float  #: its t statistic (HAC)
+    spring_share: float  #: |k|·rms(y − ȳ) / rms(u)
+    stribeck_v: float  #: extra friction at low speed, ΔC·e^{−|ẏ|/v₁} (volts at rest)
+    stribeck_speed_mps: float  #: v₁
+    stribeck_t: float
+    stribeck_share: float
+    residual_rms_m: float  #: position residual of the output-error fit
+    noise_ratio: float  #: residual rms / encoder noise (≈ 1 when the model explains everything)
+    whiteness_q: float  #: Ljung–Box Q of the residual over ``whiteness_lags`` lags
+    whiteness_lags: int
+    whiteness_p: float  #: its p-value (χ²)
+
+    def to_dict(self) -> dict[str, float]:
+        return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
+
+
+def _ljung_box(r: FloatArray, lags: int) -> tuple[float, float]:
+    from scipy.stats import chi2
+
+    x = r - r.mean()
+    den = float(x @ x)
+    n = len(x)
+    if den == 0.0 or n <= lags + 1:
+        return 0.0, 1.0
+    rho = np.array([float(x[:-k] @ x[k:]) / den for k in range(1, lags + 1)])
+    q = float(n * (n + 2) * np.sum(rho**2 / (n - np.arange(1, lags + 1))))
+    return q, float(chi2.sf(q, lags))
+
+
+def _diagnose(
+    oe: _OutputError, a: float, delay_s: float, p: FloatArray, r: FloatArray, v_sign: FloatArray,
+    sigma_n: float, lags: int,
+) -> Diagnostics:
+    """Refit with a spring column (−y) and a low-speed friction column (−sgn·e^{−|v|/v₁}); their t
+    statistics and sizes say whether the residual depends on position or velocity."""
+    used_v = np.abs(v_sign[oe.idx])
+    v1 = max(float(np.percentile(used_v, 10)) / 2.0, 1e-12)
+    sgn = np.sign(v_sign)
+    y_c = oe.y - float(oe.y[oe.idx].mean())
+    extra = np.column_stack([-y_c, -sgn * np.exp(-np.abs(v_sign) / v1)])
+    cols = oe.columns(a, delay_s, extra)
+    A = cols[:, 1:]
+    q, *_ = np.linalg.lstsq(A, cols[:, 0], rcond=None)
+    res = cols[:, 0] - A @ q
+    cov = _sandwich(A, res, lags)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    b = q[0] if q[0] != 0 else p[0]
+    k_v = float(q[3] / b)
+    dc_v = float(q[4] / b)
+    u_rms = float(np.sqrt(np.mean(oe.u[oe.idx] ** 2))) or 1.0
+    spring_share = abs(k_v) * float(np.sqrt(np.mean(y_c[oe.idx] ** 2))) / u_rms
+    stribeck_share = abs(dc_v) * float(np.sqrt(np.mean(np.exp(-2 * used_v / v1)))) / u_rms
+    wl = 20
+    qlb, pval = _ljung_box(r, wl)
+    rms = float(np.sqrt(np.mean(r**2)))
+    return Diagnostics(
+        spring_v_per_m=k_v,
+        spring_t=float(q[3] / se[3]) if se[3] > 0 else 0.0,
+        spring_share=spring_share,
+        stribeck_v=dc_v,
+        stribeck_speed_mps=v1,
+        stribeck_t=float(q[4] / se[4]) if se[4] > 0 else 0.0,
+        stribeck_share=stribeck_share,
+        residual_rms_m=rms,
+        noise_ratio=rms / sigma_n if sigma_n > 0 else math.inf,
+        whiteness_q=qlb,
+        whiteness_lags=wl,
+        whiteness_p=pval,
+    )
+
+
+def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResult:
+    """Least-squares fit of H, c, C⁺, C⁻ and the input delay (raises :class:`IdentificationError`
+    for unusable data): the kernel fit, then output error on the one-way stretches."""
+    opt = options or FitOptions()
+    name = rec.name
+    T = rec.period_s
+    ker = Kernel.build(opt.filter_half_width_s, opt.filter_order)
+    n = ker.half_samples(T)
+    check_units(rec, opt)
+    if opt.input_delay_s is not None and opt.input_delay_s >= 2 * T:
+        raise IdentificationError(f"{name}: input delay {opt.input_delay_s} s: expected < 2 sample periods")
+    need = max(opt.min_duration_s, 10 * (2 * n + 1) * T)
+    if rec.duration_s < need:
+        raise IdentificationError(
+            f"{name}: too short: {rec.duration_s:.3g} s of data, need at least {need:.3g} s "
+            f"(≥ {opt.min_duration_s:g} s and 10 kernel widths)"
+        )
+
+    # Saturation: most of the samples at the limit carry no information about the plant.
+    u_abs = np.abs(rec.u_v)
+    u_lim = opt.u_limit_v if opt.u_limit_v is not None else float(u_abs.max())
+    if u_lim > 0.0:
+        sat = float(np.mean(u_abs >= u_lim * (1.0 - 1e-6)))
+        if sat > opt.max_saturated_fraction:
+            raise IdentificationError(
+                f"{name}: saturated: u is at its limit ±{u_lim:.4g} V on {100 * sat:.0f}% of the samples "
+                f"(at most {100 * opt.max_saturated_fraction:.0f}% allowed); reduce the excitation"
+            )
+
+    ee = _equation_error(rec, opt, opt.input_delay_s or 0.0)
+    notes: list[str] = []
+    if opt.zoh is ZohMode.NAIVE:  # the comparison mode: the kernel fit with u as point samples, nothing else
+        theta, ci = ee.theta.copy(), ee.ci95.copy()
+        delay, delay_ci, diag = opt.input_delay_s or 0.0, 0.0, None
+        n_used, resid_v = int((ee.pos | ee.neg).sum()), ee.resid_rms_v
+    else:
+        theta, ci, delay, delay_ci, diag, n_used, resid_v = _refine(rec, opt, ee, notes)
+
     h, c, cp, cn = (float(v) for v in theta)
     ci95 = dict(zip(PARAM_NAMES, (float(v) for v in ci), strict=True))
-
-    notes: list[str] = []
     if h <= 0.0:
         raise IdentificationError(f"{name}: fitted H = {h:.4g} <= 0: no usable acceleration content in the data")
     if c < 0.0:
-        if -c <= ci95["c"]:
+        if -c <= max(ci95["c"], 1e-9):
             notes.append(f"c = {c:.3g} < 0 within its uncertainty (±{ci95['c']:.2g}): set to 0")
             c = 0.0
         else:
@@ -458,7 +775,7 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
                     "(gravity, amplifier offset) or a model mismatch? set to 0"
                 )
                 fric[key] = 0.0
-    for key, col in (("coulomb_pos_v", 2), ("coulomb_neg_v", 3)):
+    for key, vif in (("coulomb_pos_v", ee.vif[0]), ("coulomb_neg_v", ee.vif[1])):
         half = ci95[key]
         rel_bad = half > opt.warn_relative_ci * abs(fric[key])
         if rel_bad and half > opt.warn_absolute_ci_v:
@@ -466,7 +783,6 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
                 f"{key} is poorly conditioned: {fric[key]:.4g} ± {half:.2g} V (95%); excite longer or with more "
                 "speeds in that direction"
             )
-        vif = _vif(Xs[use], col)
         if vif > opt.warn_vif:
             notes.append(
                 f"{key} is poorly conditioned: its regressor is nearly collinear with the others (VIF {vif:.0f}); "
@@ -474,8 +790,11 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
             )
     for key in ("h", "c"):
         val = h if key == "h" else c
-        if val > 0 and ci95[key] > 0.1 * val:
-            notes.append(f"{key} is poorly determined: {val:.4g} ± {ci95[key]:.2g} (95%)")
+        if val > 0 and ci95[key] > opt.warn_relative_ci_dynamics * val:
+            notes.append(
+                f"{key} is poorly determined: {val:.4g} ± {ci95[key]:.2g} (95%, {100 * ci95[key] / val:.1f}% > "
+                f"{100 * opt.warn_relative_ci_dynamics:g}%); excite with more acceleration (multisine) or longer"
+            )
     for note in notes:
         warnings.warn(f"{name}: {note}", IdentificationWarning, stacklevel=2)
 
@@ -486,17 +805,162 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
         coulomb_pos_v=fric["coulomb_pos_v"],
         coulomb_neg_v=fric["coulomb_neg_v"],
         ci95=ci95,
-        residual_rms_v=float(np.sqrt(np.mean(resid[use] ** 2))),
-        samples_used=int(use.sum()),
-        samples_pos=n_pos,
-        samples_neg=n_neg,
-        noise_std_m=sigma_n,
-        velocity_threshold_mps=float(v_thr),
+        residual_rms_v=resid_v,
+        samples_used=n_used,
+        samples_pos=int(ee.pos.sum()),
+        samples_neg=int(ee.neg.sum()),
+        noise_std_m=ee.sigma_n,
+        velocity_threshold_mps=ee.v_thr,
         period_s=T,
         duration_s=rec.duration_s,
         options=opt,
         warnings=tuple(notes),
+        input_delay_s=delay,
+        input_delay_ci95_s=delay_ci,
+        input_delay_estimated=opt.input_delay_s is None and opt.zoh is not ZohMode.NAIVE,
+        diagnostics=diag,
     )
+
+
+def _levenberg_marquardt(
+    fun: Callable[[FloatArray], FloatArray], x0: FloatArray, upper: FloatArray, max_iter: int = 40
+) -> FloatArray:
+    """Minimise ‖fun(x)‖² over 0 <= x <= upper (a few parameters of order 1; forward-difference Jacobian)."""
+    x = np.clip(x0.astype(np.float64), 0.0, upper)
+    r = fun(x)
+    cost = float(r @ r)
+    lam = 1e-3
+    steps = np.full(len(x), 1e-4)
+    for _ in range(max_iter):
+        J = np.empty((len(r), len(x)))
+        for j in range(len(x)):
+            e = np.zeros(len(x))
+            h = steps[j] if x[j] + steps[j] <= upper[j] else -steps[j]
+            e[j] = h
+            J[:, j] = (fun(x + e) - r) / h
+        g = J.T @ r
+        JtJ = J.T @ J
+        improved = False
+        for _ in range(12):
+            A = JtJ + lam * np.diag(np.diag(JtJ) + 1e-300)
+            try:
+                dx = -np.linalg.solve(A, g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            xn = np.clip(x + dx, 0.0, upper)
+            rn = fun(xn)
+            cn = float(rn @ rn)
+            if cn < cost:
+                done = cost - cn <= 1e-13 * cost or float(np.max(np.abs(xn - x))) < 1e-10
+                x, r, cost = xn, rn, cn
+                lam = max(lam / 10.0, 1e-12)
+                improved = True
+                break
+            lam *= 10.0
+        if not improved or done:
+            break
+    return x
+
+
+def _refine(
+    rec: StageRecording, opt: FitOptions, ee: _EquationError, notes: list[str]
+) -> tuple[FloatArray, FloatArray, float, float, Diagnostics, int, float]:
+    """Output error on the one-way stretches, from the kernel fit; the input delay when not given."""
+    name = rec.name
+    T = rec.period_s
+    N = len(rec)
+    ker_s = Kernel.build(opt.filter_half_width_s / 2.0, opt.filter_order)
+    margin = ker_s.half_samples(T) + 1
+    min_len = max(10, round((opt.min_segment_s if opt.min_segment_s is not None else 5 * opt.filter_half_width_s) / T))
+    stretches, longest = _one_way_stretches(ee, margin, min_len)
+    if not stretches or not any(d > 0 for *_, d in stretches) or not any(d < 0 for *_, d in stretches):
+        raise IdentificationError(
+            f"{name}: no one-way stretch is long enough in both directions: the longest lasts {longest * T:.3g} s, "
+            f"the fit needs {min_len * T:.3g} s; lengthen the sweeps"
+        )
+    idx = np.concatenate([np.arange(lo, hi) for lo, hi, _ in stretches])
+    seg = np.concatenate([np.full(hi - lo, i) for i, (lo, hi, _) in enumerate(stretches)])
+    tau = np.concatenate([np.arange(hi - lo) * T for lo, hi, _ in stretches])
+    ind_pos = np.zeros(N)
+    ind_neg = np.zeros(N)
+    for lo, hi, d in stretches:
+        (ind_pos if d > 0 else ind_neg)[lo:hi] = 1.0
+    starts = np.cumsum([0] + [hi - lo for lo, hi, _ in stretches[:-1]]).astype(np.intp)
+    oe = _OutputError(rec.u_v, rec.y_m, T, idx, seg, tau, ind_pos, ind_neg, len(stretches), starts)
+
+    a0 = max(float(ee.theta[1] / ee.theta[0]), 0.0)
+    fixed = opt.input_delay_s
+    d_min, d_max = -0.5, 1.99  # periods: a delay a little below 0 (u recorded late) keeps 0 inside the range
+    if fixed is None:
+        grid = np.arange(0.0, d_max, 0.5)
+        costs = [float(np.sum(oe.solve(a0, g * T)[2] ** 2)) for g in grid]
+        d0 = float(grid[int(np.argmin(costs))])
+    else:
+        d0 = fixed / T
+    a_scale = max(a0, 1.0)
+
+    def resid(q: FloatArray) -> FloatArray:
+        a = float(q[0]) * a_scale
+        d = (float(q[1]) + d_min) * T if fixed is None else fixed
+        return oe.solve(a, d)[2]
+
+    x0 = np.array([a0 / a_scale] + ([d0 - d_min] if fixed is None else []))
+    hi_b = np.array([np.inf] + ([d_max - d_min] if fixed is None else []))
+    q = _levenberg_marquardt(resid, x0, hi_b)
+    a = float(q[0]) * a_scale
+    delay = (float(q[1]) + d_min) * T if fixed is None else float(fixed)
+    p, A, r = oe.solve(a, delay)
+
+    # Jacobian for the covariance: the linear columns and −∂r/∂(a, D) at fixed p.
+    def r_at(a_: float, d_: float) -> FloatArray:
+        cols = oe.columns(a_, d_)
+        out: FloatArray = cols[:, 0] - cols[:, 1:] @ p
+        return out
+
+    ea = 1e-4 * max(a, 1.0)
+    jq = [-(r_at(a + ea, delay) - r_at(max(a - ea, 0.0), delay)) / (a + ea - max(a - ea, 0.0))]
+    if fixed is None:
+        ed = 1e-3
+        d_hi, d_lo = min(delay / T + ed, d_max), max(delay / T - ed, d_min)
+        jq.append(-(r_at(a, d_hi * T) - r_at(a, d_lo * T)) / (d_hi - d_lo))
+    J = np.column_stack([A, *jq])
+    lags = 20
+    cov = _sandwich(J, r, lags)
+    b, P, Q = (float(v) for v in p)
+    D = np.zeros((4, J.shape[1]))
+    D[0, 0] = -1.0 / b**2
+    D[1, 0], D[1, 3] = -a / b**2, 1.0 / b
+    D[2, 0], D[2, 1] = -P / b**2, 1.0 / b
+    D[3, 0], D[3, 2] = -Q / b**2, 1.0 / b
+    cov_t = D @ cov @ D.T
+    theta = np.array([1.0 / b, a / b, P / b, Q / b])
+    ci = Z95 * np.sqrt(np.maximum(np.diag(cov_t), 0.0))
+    delay_ci = Z95 * T * math.sqrt(max(float(cov[4, 4]), 0.0)) if fixed is None else 0.0
+    if fixed is None and delay / T > d_max - 0.02:
+        notes.append(
+            f"the input delay comes out at the end of the searched range ({delay / T:.2f} periods): a longer "
+            "delay, or a model mismatch; give --input-delay if it is known"
+        )
+    diag = _diagnose(oe, a, delay, p, r, ee.v_sign, ee.sigma_n, lags)
+    if abs(diag.spring_t) > opt.diagnostic_t and diag.spring_share > opt.diagnostic_share:
+        notes.append(
+            f"the residual depends on position: a spring-like force of {diag.spring_v_per_m:.3g} V/m "
+            f"(t = {diag.spring_t:.0f}, {100 * diag.spring_share:.1f}% of the rms input) that the model lacks; "
+            "H, c and the friction are not trustworthy"
+        )
+    if abs(diag.stribeck_t) > opt.diagnostic_t and diag.stribeck_share > opt.diagnostic_share:
+        notes.append(
+            f"the residual depends on velocity: {diag.stribeck_v:+.3g} V of extra friction near rest "
+            f"(decaying over {diag.stribeck_speed_mps:.3g} m/s, t = {diag.stribeck_t:.0f}; Stribeck friction?) "
+            "that the model lacks; the fitted friction is an average"
+        )
+    if diag.whiteness_p < 1e-6 and diag.noise_ratio > 1.5:
+        notes.append(
+            f"the residual is not white (Ljung–Box Q = {diag.whiteness_q:.0f} over {diag.whiteness_lags} lags) and "
+            f"{diag.noise_ratio:.1f}× the encoder noise: the model misses part of the dynamics"
+        )
+    return theta, ci, delay, delay_ci, diag, len(idx), float(np.sqrt(np.mean(r**2)))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -533,6 +997,9 @@ def simulate_response(
     n = len(u_v)
     ys = np.empty(n)
     vs = np.empty(n)
+    if delay_s < 0.0:  # u_k acts before t_k: u_{k+1} from t_k + d + T
+        u_v = np.append(u_v[1:], u_v[-1])
+        delay_s += period_s
     frac = delay_s / period_s
     whole = math.floor(frac)
     part = (frac - whole) * period_s
@@ -556,12 +1023,12 @@ def validate(rec: StageRecording, result: FitResult) -> Validation:
     Position is compared sample by sample; velocity as the same filtered derivative h′∗y of the
     measured and of the simulated positions (like with like)."""
     opt = result.options
-    sig = filter_signals(rec, opt)
+    sig = filter_signals(rec, opt, result.input_delay_s)
     idx = np.flatnonzero(sig.valid)
     start, stop = int(idx[0]), int(idx[-1]) + 1
     u = rec.u_v[start:]
     y_model, _ = simulate_response(
-        result.params, u, rec.period_s, float(sig.y_m[start]), float(sig.v_mps[start]), opt.input_delay_s
+        result.params, u, rec.period_s, float(sig.y_m[start]), float(sig.v_mps[start]), result.input_delay_s
     )
     ker = Kernel.build(opt.filter_half_width_s, opt.filter_order)
     n = ker.half_samples(rec.period_s)
@@ -685,7 +1152,7 @@ def identified_stage(ident: Identification, digits: int = 6) -> IdentifiedStage:
         duration_s=round(f.duration_s, 6),
         period_s=float(f"{f.period_s:.9g}"),
         noise_std_m=float(f"{f.noise_std_m:.3g}"),
-        input_delay_s=f.options.input_delay_s,
+        input_delay_s=f.input_delay_s,
         warnings=f.warnings,
     )
 
