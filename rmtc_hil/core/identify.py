@@ -76,6 +76,7 @@ class FitOptions:
     warn_vif: float = 50.0  #: warn when a friction column's variance inflation factor exceeds this
     warn_relative_ci_dynamics: float = 0.02  #: warn when the 95 % half-width of H or c exceeds this fraction
     min_segment_s: float | None = None  #: shortest one-way stretch the output-error fit uses (None: 5·W)
+    stick_margin: float = 4.0  #: the output-error fit uses stretches faster than this many velocity fluctuations
     min_fit_percent: float = 50.0  #: validation position fit below this: refused (unless forced)
     max_period_s: float = 0.1  #: a sample period above this: t is not in seconds (ms?)
     max_span_m: float = 2.0  #: a position span above this: y is not in metres (µm, mm?)
@@ -409,6 +410,10 @@ def check_units(rec: StageRecording, options: FitOptions | None = None) -> float
     return sigma
 
 
+class _NoStretches(Exception):
+    """The output-error fit has no one-way stretch to work on (internal: the kernel fit stands in)."""
+
+
 @dataclass(frozen=True)
 class _EquationError:
     """The kernel (equation-error) fit: the starting point of the output-error fit, and its masks."""
@@ -610,13 +615,14 @@ class _OutputError:
 
 
 def _one_way_stretches(
-    ee: _EquationError, margin: int, min_len: int
+    ee: _EquationError, margin: int, min_len: int, v_thr: float
 ) -> tuple[list[tuple[int, int, int]], int]:
     """(start, stop, direction) of the stretches with one sign of velocity throughout (``margin``
-    samples inside the runs where |v| > threshold), at least ``min_len`` samples long."""
+    samples inside the runs where |v| > ``v_thr``), at least ``min_len`` samples long."""
     out: list[tuple[int, int, int]] = []
     longest = 0
-    for direction, raw in ((1, ee.moving & (ee.v_sign > 0)), (-1, ee.moving & (ee.v_sign < 0))):
+    fast = ee.moving & (np.abs(ee.v_sign) > v_thr)
+    for direction, raw in ((1, fast & (ee.v_sign > 0)), (-1, fast & (ee.v_sign < 0))):
         starts, stops = _runs(raw)
         for a0, b0 in zip(starts, stops, strict=True):
             lo, hi = int(a0) + margin, int(b0) - margin
@@ -625,6 +631,29 @@ def _one_way_stretches(
                 out.append((lo, hi, direction))
     out.sort()
     return out, longest
+
+
+def velocity_fluctuation(rec: StageRecording, ee_moving: BoolArray, sigma_n: float, options: FitOptions) -> float:
+    """The rms of the true velocity's fast fluctuation (the loop feeding encoder noise back, ripple):
+    var(v_fast − v_dir) on the moving samples less what the encoder noise alone gives, v_fast from a
+    kernel of W/10 and v_dir the direction kernel (W/2). A sweep slower than a few times this sticks
+    now and then where the fit cannot see it."""
+    T = rec.period_s
+    kf = Kernel.build(options.filter_half_width_s / 10.0, options.filter_order)
+    ks = Kernel.build(options.filter_half_width_s / 2.0, options.filter_order)
+    nf, ns = kf.half_samples(T), ks.half_samples(T)
+    tf, ts = kf.taps(T, 1), ks.taps(T, 1)
+    diff = ts.copy()
+    diff[ns - nf : ns + nf + 1] -= tf
+    y = rec.y_m - rec.y_m[0]
+    d = _apply(tf, y, -nf) - _apply(ts, y, -ns)
+    m = ee_moving.copy()
+    m[: ns + 1] = False
+    m[len(m) - ns - 1 :] = False
+    if m.sum() < 10:
+        return 0.0
+    var = float(np.mean(d[m] ** 2)) - sigma_n**2 * float(diff @ diff)
+    return math.sqrt(max(var, 0.0))
 
 
 def _sandwich(J: FloatArray, r: FloatArray, lags: int) -> FloatArray:
@@ -749,7 +778,17 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
         delay, delay_ci, diag = opt.input_delay_s or 0.0, 0.0, None
         n_used, resid_v = int((ee.pos | ee.neg).sum()), ee.resid_rms_v
     else:
-        theta, ci, delay, delay_ci, diag, n_used, resid_v = _refine(rec, opt, ee, notes)
+        try:
+            theta, ci, delay, delay_ci, diag, n_used, resid_v = _refine(rec, opt, ee, notes)
+        except _NoStretches as exc:
+            notes.append(
+                f"the output-error fit is not possible: {exc}; these are the kernel fit's values, which closed-loop "
+                "noise biases (H and c can be off by several %, even tens of %, beyond their intervals): excite "
+                "with faster sweeps, or reduce the noise"
+            )
+            theta, ci = ee.theta.copy(), ee.ci95.copy()
+            delay, delay_ci, diag = opt.input_delay_s or 0.0, 0.0, None
+            n_used, resid_v = int((ee.pos | ee.neg).sum()), ee.resid_rms_v
 
     h, c, cp, cn = (float(v) for v in theta)
     ci95 = dict(zip(PARAM_NAMES, (float(v) for v in ci), strict=True))
@@ -817,7 +856,7 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
         warnings=tuple(notes),
         input_delay_s=delay,
         input_delay_ci95_s=delay_ci,
-        input_delay_estimated=opt.input_delay_s is None and opt.zoh is not ZohMode.NAIVE,
+        input_delay_estimated=opt.input_delay_s is None and diag is not None,
         diagnostics=diag,
     )
 
@@ -863,22 +902,13 @@ def _levenberg_marquardt(
     return x
 
 
-def _refine(
-    rec: StageRecording, opt: FitOptions, ee: _EquationError, notes: list[str]
-) -> tuple[FloatArray, FloatArray, float, float, Diagnostics, int, float]:
-    """Output error on the one-way stretches, from the kernel fit; the input delay when not given."""
-    name = rec.name
+def _fit_output_error(
+    rec: StageRecording, stretches: list[tuple[int, int, int]], a0: float, fixed: float | None,
+    d_range: tuple[float, float], d_start: float | None = None,
+) -> tuple[_OutputError, float, float, FloatArray, FloatArray, FloatArray]:
+    """Output error on the given stretches: (model, a, delay, [b, b·C⁺, b·C⁻], columns, residual)."""
     T = rec.period_s
     N = len(rec)
-    ker_s = Kernel.build(opt.filter_half_width_s / 2.0, opt.filter_order)
-    margin = ker_s.half_samples(T) + 1
-    min_len = max(10, round((opt.min_segment_s if opt.min_segment_s is not None else 5 * opt.filter_half_width_s) / T))
-    stretches, longest = _one_way_stretches(ee, margin, min_len)
-    if not stretches or not any(d > 0 for *_, d in stretches) or not any(d < 0 for *_, d in stretches):
-        raise IdentificationError(
-            f"{name}: no one-way stretch is long enough in both directions: the longest lasts {longest * T:.3g} s, "
-            f"the fit needs {min_len * T:.3g} s; lengthen the sweeps"
-        )
     idx = np.concatenate([np.arange(lo, hi) for lo, hi, _ in stretches])
     seg = np.concatenate([np.full(hi - lo, i) for i, (lo, hi, _) in enumerate(stretches)])
     tau = np.concatenate([np.arange(hi - lo) * T for lo, hi, _ in stretches])
@@ -888,16 +918,15 @@ def _refine(
         (ind_pos if d > 0 else ind_neg)[lo:hi] = 1.0
     starts = np.cumsum([0] + [hi - lo for lo, hi, _ in stretches[:-1]]).astype(np.intp)
     oe = _OutputError(rec.u_v, rec.y_m, T, idx, seg, tau, ind_pos, ind_neg, len(stretches), starts)
-
-    a0 = max(float(ee.theta[1] / ee.theta[0]), 0.0)
-    fixed = opt.input_delay_s
-    d_min, d_max = -0.5, 1.99  # periods: a delay a little below 0 (u recorded late) keeps 0 inside the range
-    if fixed is None:
+    d_min, d_max = d_range
+    if fixed is not None:
+        d0 = fixed / T
+    elif d_start is not None:
+        d0 = d_start / T
+    else:
         grid = np.arange(0.0, d_max, 0.5)
         costs = [float(np.sum(oe.solve(a0, g * T)[2] ** 2)) for g in grid]
         d0 = float(grid[int(np.argmin(costs))])
-    else:
-        d0 = fixed / T
     a_scale = max(a0, 1.0)
 
     def resid(q: FloatArray) -> FloatArray:
@@ -911,6 +940,51 @@ def _refine(
     a = float(q[0]) * a_scale
     delay = (float(q[1]) + d_min) * T if fixed is None else float(fixed)
     p, A, r = oe.solve(a, delay)
+    return oe, a, delay, p, A, r
+
+
+def _refine(
+    rec: StageRecording, opt: FitOptions, ee: _EquationError, notes: list[str]
+) -> tuple[FloatArray, FloatArray, float, float, Diagnostics, int, float]:
+    """Output error on the one-way stretches, from the kernel fit; the input delay when not given."""
+    T = rec.period_s
+    ker_s = Kernel.build(opt.filter_half_width_s / 2.0, opt.filter_order)
+    margin = ker_s.half_samples(T) + 1
+    min_len = max(10, round((opt.min_segment_s if opt.min_segment_s is not None else 5 * opt.filter_half_width_s) / T))
+    v_fluct = velocity_fluctuation(rec, ee.moving, ee.sigma_n, opt)
+    v_thr = max(ee.v_thr, opt.stick_margin * v_fluct)
+    stretches, longest = _one_way_stretches(ee, margin, min_len, v_thr)
+    if not stretches or not any(d > 0 for *_, d in stretches) or not any(d < 0 for *_, d in stretches):
+        why = (
+            f"faster than {opt.stick_margin:g}× the velocity fluctuation ({v_fluct:.3g} m/s rms: the loop feeding "
+            "encoder noise back; the stage may stick unseen during slower sweeps)"
+            if v_thr > ee.v_thr else f"clearly moving (|ẏ| > {v_thr:.3g} m/s)"
+        )
+        raise _NoStretches(
+            f"no one-way stretch of at least {min_len * T:.3g} s in both directions {why} (the longest: "
+            f"{longest * T:.3g} s)"
+        )
+    a0 = max(float(ee.theta[1] / ee.theta[0]), 0.0)
+    fixed = opt.input_delay_s
+    d_min, d_max = -0.5, 1.99  # periods: a delay a little below 0 (u recorded late) keeps 0 inside the range
+    oe, a, delay, p, A, r = _fit_output_error(rec, stretches, a0, fixed, (d_min, d_max))
+    # Stretches the model cannot follow (true velocity reversals hidden in the noise, a bump): their
+    # residual is far above the encoder noise while the others' is not; drop them and fit again.
+    dropped = 0
+    for _ in range(2):
+        rms_seg = np.sqrt(np.add.reduceat(r * r, oe.starts) / np.diff(np.append(oe.starts, len(r))))
+        good = rms_seg <= max(2.0 * float(np.median(rms_seg)), 1.5 * ee.sigma_n)
+        keep = [st for st, g in zip(stretches, good, strict=True) if g]
+        if good.all() or not any(d > 0 for *_, d in keep) or not any(d < 0 for *_, d in keep):
+            break
+        dropped += int((~good).sum())
+        stretches = keep
+        oe, a, delay, p, A, r = _fit_output_error(rec, stretches, a, fixed, (d_min, d_max), delay)
+    if dropped:
+        notes.append(
+            f"{dropped} of {dropped + len(stretches)} one-way stretches dropped: the model does not follow them "
+            "(residual far above the encoder noise; velocity reversals hidden in the noise, or a disturbance)"
+        )
 
     # Jacobian for the covariance: the linear columns and −∂r/∂(a, D) at fixed p.
     def r_at(a_: float, d_: float) -> FloatArray:
@@ -960,7 +1034,7 @@ def _refine(
             f"the residual is not white (Ljung–Box Q = {diag.whiteness_q:.0f} over {diag.whiteness_lags} lags) and "
             f"{diag.noise_ratio:.1f}× the encoder noise: the model misses part of the dynamics"
         )
-    return theta, ci, delay, delay_ci, diag, len(idx), float(np.sqrt(np.mean(r**2)))
+    return theta, ci, delay, delay_ci, diag, len(oe.idx), float(np.sqrt(np.mean(r**2)))
 
 
 # ------------------------------------------------------------------------------------------------
