@@ -392,12 +392,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="excitation length per stage [s], 0.1 to 3600 (default: 20)")
     p.add_argument("--json", action="store_true", help="print the fit as one JSON object")
     p.add_argument("--input-delay", type=finite_float, default=None, metavar="S",
-                   help="u_k acts from t_k + S (0 <= S < 2 periods; default: 0 offline, on the bus the "
+                   help="u_k acts from t_k + S (0 <= S < 2 periods; default: estimated offline, on the bus the "
                         "configured drive timing's delay + current-loop lag)")
     p.add_argument("--travel", type=bounded_float(0.0, 10.0, lo_open=True), default=None, metavar="M",
                    help="bus: at most this half-range around the start position [m]")
     p.add_argument("--save-recording", type=out_file, default=None, metavar="FILE.csv",
                    help="bus: also write t, u, y as CSV")
+    p.add_argument("--force", action="store_true",
+                   help="write the result even when its validation fit is below the threshold (marked so)")
     p.set_defaults(module="identify")
 
     p = sub.add_parser("tune", help="gains for an identified plant: margins + a Monte-Carlo sweep, configs to run")

@@ -303,9 +303,10 @@ def test_error_non_finite_and_non_uniform() -> None:
 
 
 def test_warning_when_friction_poorly_conditioned() -> None:
-    """One sweep speed, no multisine: c·ẏ is nearly collinear with the friction columns."""
+    """One sweep speed, a negligible multisine: c·ẏ is nearly collinear with the friction columns."""
     plan = design_excitation(COARSE_NOMINAL, COARSE_LIMITS, 10.0)
-    plan = dataclasses.replace(plan, speeds_mps=(plan.speeds_mps[1],), amps_v=(0.0,) * len(plan.amps_v), segments=())
+    tiny = tuple(1e-4 * a for a in plan.amps_v)
+    plan = dataclasses.replace(plan, speeds_mps=(plan.speeds_mps[1],), amps_v=tiny, segments=())
     rec = simulate_excitation(plan, MassDamperPlant(COARSE), Encoder(1e-6, 1e-7, np.random.default_rng(0)))
     with pytest.warns(IdentificationWarning, match="poorly conditioned"):
         fit = fit_stage(rec)

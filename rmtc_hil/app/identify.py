@@ -14,6 +14,27 @@ The output YAML (schema :class:`~rmtc_hil.core.identify.IdentificationReport`) h
 ``plant`` mapping (StageParams: a, b, coulomb_pos_v, coulomb_neg_v), a ``nominal`` mapping (a, b) and
 H, c with 95 % intervals and the validation fit. On a terminal, a progress bar per stage on the
 bus (advanced by a helper thread from the experiment's cycle count, never from the cycle itself).
+
+Keys per stage (those before ``input_delay_ci95_s`` keep their earlier meaning):
+
+- ``plant``, ``nominal``, ``h``, ``c``, ``ci95`` (95 % half-widths of h, c, coulomb_pos_v,
+  coulomb_neg_v), ``fit_percent``, ``fit_percent_velocity``, ``samples_used``, ``duration_s``,
+  ``period_s``, ``noise_std_m``, ``warnings``;
+- ``input_delay_s``: the input delay the fit used [s] (u_k acts from t_k + d); offline it is now
+  *estimated* with the parameters unless ``--input-delay`` gives it (on the bus: the configured drive
+  timing, as before); it may come out slightly negative (u recorded late);
+- ``input_delay_ci95_s``: its 95 % half-width (0 when given); ``input_delay_estimated``: whether it was;
+- ``validation_ok``: the validation position fit reached the threshold (50 %); below it identify
+  exits 2 and writes nothing, unless ``--force`` (then false here, and a warning says so);
+- ``diagnostics`` (when the output-error fit ran): ``spring_v_per_m`` and ``spring_t`` (a force
+  k·y the residual asks for, its t statistic), ``stribeck_v``, ``stribeck_speed_mps``, ``stribeck_t``
+  (extra friction near rest, ΔC·e^{−|ẏ|/v₁}), ``residual_rms_m`` (output-error position residual),
+  ``noise_ratio`` (that residual over the encoder noise; ≈ 1 when the model explains the data),
+  ``whiteness_q``, ``whiteness_p`` (Ljung–Box over 20 lags). A term is flagged in ``warnings`` when
+  |t| > 6 and it is at least 0.5 % of the rms input.
+
+Bad input (t not in seconds, y not in metres, a non-UTF-8 CSV, an image format matplotlib cannot
+write) is refused with one line and exit status 2 before any fitting or writing.
 """
 
 from __future__ import annotations
@@ -21,6 +42,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import dataclasses
 import datetime
 import logging
 import math
@@ -71,7 +93,7 @@ def read_csv(path: str | Path, stage: str | None = None) -> dict[str, StageRecor
     ``t_s,<stage>_u_v,<stage>_y_m`` for each stage (aliases: t, u, y, position_m)."""
     p = Path(path)
     try:
-        with p.open(newline="", encoding="utf-8") as fh:
+        with p.open(newline="", encoding="utf-8-sig") as fh:  # -sig: a byte-order mark is not a header
             rows = list(csv.reader(row for row in fh if not row.lstrip().startswith("#")))
     except UnicodeDecodeError as exc:
         raise IdentificationError(f"{p}: not a UTF-8 text CSV (byte 0x{exc.object[exc.start]:02X} at offset "
@@ -280,8 +302,46 @@ def write_plot(
     plt.close(fig)
 
 
+def refuse_or_force(results: Mapping[str, Identification], force: bool) -> dict[str, Identification]:
+    """Raise :class:`IdentificationError` (one line) when a stage's validation fit is below the
+    threshold, unless ``force``: then the stage keeps a warning that says so."""
+    out: dict[str, Identification] = {}
+    refusals: list[str] = []
+    for name, ident in results.items():
+        why = ident.refusal()
+        if why is None:
+            out[name] = ident
+        elif force:
+            note = f"{why}; written anyway (--force): do not use it for control"
+            log.warning("%s", note)
+            fit = dataclasses.replace(ident.fit, warnings=(*ident.fit.warnings, note))
+            out[name] = dataclasses.replace(ident, fit=fit)
+        else:
+            refusals.append(why)
+    if refusals:
+        raise IdentificationError("; ".join(refusals) + "; nothing written (--force writes it anyway)")
+    return out
+
+
+def check_plot_format(path: str | None) -> None:
+    """``--plot`` must name an image format matplotlib writes (checked before the fit)."""
+    if not path:
+        return
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if not suffix:
+        return  # matplotlib writes PNG
+    from matplotlib.figure import Figure
+
+    formats = sorted(Figure().canvas.get_supported_filetypes())
+    if suffix not in formats:
+        raise UsageError(
+            f"--plot: {path}: .{suffix} is not an image format matplotlib writes (one of {', '.join(formats)})"
+        )
+
+
 def _emit(args: argparse.Namespace, results: Mapping[str, Identification],
           recordings: Mapping[str, StageRecording], source: str, extra: Mapping[str, Any] | None = None) -> int:
+    results = refuse_or_force(results, bool(getattr(args, "force", False)))
     text = render_yaml(results, source)
     if args.out:
         try:
@@ -293,6 +353,8 @@ def _emit(args: argparse.Namespace, results: Mapping[str, Identification],
             write_plot(args.plot, recordings, results, source)
         except OSError as exc:
             raise UsageError(f"--plot: cannot write {args.plot}: {exc.strerror}") from None
+        except ValueError as exc:  # a format matplotlib refuses after all
+            raise UsageError(f"--plot: cannot write {args.plot}: {str(exc).splitlines()[0]}") from None
     if args.json:
         obj: dict[str, Any] = {name: r.to_dict() for name, r in results.items()}
         obj["out"] = args.out
@@ -312,7 +374,10 @@ def _emit(args: argparse.Namespace, results: Mapping[str, Identification],
     return 0
 
 
-def _options(args: argparse.Namespace, u_limit_v: float | None = None, default_delay_s: float = 0.0) -> FitOptions:
+def _options(
+    args: argparse.Namespace, u_limit_v: float | None = None, default_delay_s: float | None = None
+) -> FitOptions:
+    """Offline the delay is estimated unless --input-delay gives it; on the bus the configured one is used."""
     given = getattr(args, "input_delay", None)
     delay = default_delay_s if given is None else given
     try:
@@ -585,6 +650,7 @@ def _term_signals() -> tuple[Any, ...]:
 
 # ------------------------------------------------------------------------------------------ run
 def run(args: argparse.Namespace) -> int:
+    check_plot_format(getattr(args, "plot", None))
     if args.recording and args.config:
         raise UsageError("give either CONFIG (bus experiment) or --recording FILE (offline fit), not both")
     if args.recording:

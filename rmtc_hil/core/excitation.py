@@ -4,7 +4,9 @@ The stage is held near the centre of its travel by a low-gain PD tracking a slow
 **constant-velocity sweeps** (trapezoidal velocity, several speeds, both directions: they separate
 viscous from Coulomb friction, in each direction), and a **multisine** torque (Schroeder phases,
 tones between the PD bandwidth and the fit filter's pass band: acceleration content for H) is added
-on top. Every amplitude is bounded by the configured travel, torque (|u| ≤ u_max) and velocity limits
+on top — always: a plan without it (sweeps alone, fewer than 3 tones, a zero amplitude) is refused
+(``ValueError``), since the PD's response to encoder noise would then be most of the acceleration
+the fit sees. Every amplitude is bounded by the configured travel, torque (|u| ≤ u_max) and velocity limits
 using a rough nominal model (the config's stage parameters; they need not be accurate — they only
 scale the design, the fit does not use them):
 
@@ -138,6 +140,13 @@ class ExcitationPlan:
     _starts: tuple[float, ...] = field(default=(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        if not self.freqs_hz or len(self.amps_v) != len(self.freqs_hz) or len(self.phases_rad) != len(self.freqs_hz):
+            raise ValueError("an excitation plan needs multisine tones (freqs_hz, amps_v, phases_rad of one length)")
+        if not all(math.isfinite(a) and a > 0.0 for a in self.amps_v):
+            raise ValueError(
+                f"amps_v: every multisine tone needs an amplitude > 0, got {self.amps_v}: sweeps alone carry almost "
+                "no acceleration, so H would be poorly determined"
+            )
         if not self.segments:
             object.__setattr__(self, "segments", self._build_segments())
         object.__setattr__(self, "_starts", tuple(s.t0 for s in self.segments))
@@ -217,6 +226,10 @@ def design_excitation(
     min_pass_s = 5.0 * filter_half_width_s
     if not duration_s > 2.0:
         raise ValueError(f"duration_s: expected > 2 s, got {duration_s}")
+    if n_tones < 3:
+        raise ValueError(f"n_tones: expected >= 3 (the multisine is the acceleration content for H), got {n_tones}")
+    if not multisine_velocity_ratio > 0:
+        raise ValueError(f"multisine_velocity_ratio: expected > 0 (never sweeps alone), got {multisine_velocity_ratio}")
     H0, c0 = nominal.h, nominal.c
     C0 = max(nominal.coulomb_pos_v, nominal.coulomb_neg_v, nominal.breakaway_pos_v, nominal.breakaway_neg_v)
     u_max = limits.u_max_v
@@ -272,6 +285,9 @@ def design_excitation(
     # The multisine is scaled by |ṙ|/v_top (see ExcitationPlan.multisine_v): its velocity stays below
     # a fraction of the sweep speed at every speed, so the velocity does not reverse during a sweep.
     amp = min(0.35 * u_max / u_peak, multisine_velocity_ratio * speeds[0] / v_peak, 0.35 * margin / x_peak)
+    if not (math.isfinite(amp) and amp > 0.0):
+        raise ValueError(f"the multisine amplitude comes out at {amp:.3g} V: no room for acceleration content "
+                         "within the limits (travel, u_max, v_max)")
     amps = np.full(n_tones, amp)
     return ExcitationPlan(
         duration_s=float(duration_s),

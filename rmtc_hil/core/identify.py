@@ -1129,8 +1129,24 @@ class Identification:
     fit: FitResult
     validation: Validation
 
+    @property
+    def validation_ok(self) -> bool:
+        """The simulated model follows the measurement (position fit ≥ ``FitOptions.min_fit_percent``)."""
+        return bool(self.validation.fit_percent >= self.fit.options.min_fit_percent)
+
+    def refusal(self) -> str | None:
+        """Why this identification should not be used (None: nothing against it)."""
+        if self.validation_ok:
+            return None
+        return (
+            f"{self.fit.name}: the identified model does not describe the data: simulated with the recorded u it "
+            f"fits the measured position to {self.validation.fit_percent:.1f} % (threshold "
+            f"{self.fit.options.min_fit_percent:g} %); unmodelled forces (a spring, Stribeck friction, a bump), a "
+            "wrong delay or bad data"
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        return {**self.fit.to_dict(), **self.validation.to_dict()}
+        return {**self.fit.to_dict(), **self.validation.to_dict(), "validation_ok": self.validation_ok}
 
 
 def identify(rec: StageRecording, options: FitOptions | None = None) -> Identification:
@@ -1169,6 +1185,21 @@ class Ci95:
 
 
 @dataclass(frozen=True)
+class StageDiagnostics:
+    """The residual checks of :class:`Diagnostics`, as written (see app/identify.py's docstring)."""
+
+    spring_v_per_m: float
+    spring_t: float
+    stribeck_v: float
+    stribeck_speed_mps: float
+    stribeck_t: float
+    residual_rms_m: float
+    noise_ratio: float
+    whiteness_q: float
+    whiteness_p: float
+
+
+@dataclass(frozen=True)
 class IdentifiedStage:
     """One identified stage as written by ``rmtc-hil identify``.
 
@@ -1190,6 +1221,10 @@ class IdentifiedStage:
     noise_std_m: float
     input_delay_s: float = 0.0
     warnings: tuple[str, ...] = ()
+    input_delay_ci95_s: float = 0.0
+    input_delay_estimated: bool = False
+    validation_ok: bool = True
+    diagnostics: StageDiagnostics | None = None
 
     def __post_init__(self) -> None:
         if not self.h > 0:
@@ -1226,9 +1261,22 @@ def identified_stage(ident: Identification, digits: int = 6) -> IdentifiedStage:
         duration_s=round(f.duration_s, 6),
         period_s=float(f"{f.period_s:.9g}"),
         noise_std_m=float(f"{f.noise_std_m:.3g}"),
-        input_delay_s=f.input_delay_s,
+        input_delay_s=float(f"{f.input_delay_s:.6g}"),
         warnings=f.warnings,
+        input_delay_ci95_s=float(f"{f.input_delay_ci95_s:.3g}"),
+        input_delay_estimated=f.input_delay_estimated,
+        validation_ok=ident.validation_ok,
+        diagnostics=_stage_diagnostics(f.diagnostics),
     )
+
+
+def _stage_diagnostics(d: Diagnostics | None) -> StageDiagnostics | None:
+    if d is None:
+        return None
+    return StageDiagnostics(**{
+        k: float(f"{getattr(d, k):.4g}") if math.isfinite(getattr(d, k)) else 0.0
+        for k in StageDiagnostics.__dataclass_fields__
+    })
 
 
 def report_dict(results: Mapping[str, Identification], source: str = "") -> dict[str, Any]:
@@ -1252,6 +1300,11 @@ def report_dict(results: Mapping[str, Identification], source: str = "") -> dict
             "noise_std_m": st.noise_std_m,
             "input_delay_s": st.input_delay_s,
             "warnings": list(st.warnings),
+            "input_delay_ci95_s": st.input_delay_ci95_s,
+            "input_delay_estimated": st.input_delay_estimated,
+            "validation_ok": st.validation_ok,
         }
+        if st.diagnostics is not None:
+            out[name]["diagnostics"] = {k: getattr(st.diagnostics, k) for k in StageDiagnostics.__dataclass_fields__}
     out["source"] = source
     return out
