@@ -28,6 +28,7 @@ A constant offset in u (gravity, amplifier offset) cannot be told apart from asy
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import warnings
@@ -682,6 +683,9 @@ class Diagnostics:
     whiteness_q: float  #: Ljung–Box Q of the residual over ``whiteness_lags`` lags
     whiteness_lags: int
     whiteness_p: float  #: its p-value (χ²)
+    breakaway_pos_v: float = math.nan  #: the u the stage stays at rest under, pushing + (95th percentile)
+    breakaway_neg_v: float = math.nan  #: ... pushing − (as a positive level)
+    rest_samples: int = 0  #: samples clearly at rest (the breakaway levels come from these)
 
     def to_dict(self) -> dict[str, float]:
         return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
@@ -740,6 +744,29 @@ def _diagnose(
         whiteness_lags=wl,
         whiteness_p=pval,
     )
+
+
+def _breakaway(rec: StageRecording, ee: _EquationError, opt: FitOptions) -> tuple[float, float, float, int]:
+    """u while the stage is clearly at rest (the direction kernel's |ẏ| < 3σ over its own width):
+    the 95th percentile pushing + and pushing −, the noise of u there, and the number of samples."""
+    T = rec.period_s
+    ks = Kernel.build(opt.filter_half_width_s / 2.0, opt.filter_order)
+    ns = ks.half_samples(T)
+    sigma_v = max(ee.sigma_n, 1e-12) * float(np.sqrt(np.sum(ks.taps(T, 1) ** 2)))
+    rest = _eroded(np.abs(ee.v_sign) < 3.0 * sigma_v, ns)
+    rest[: 2 * ns + 1] = False
+    rest[len(rest) - 2 * ns - 1 :] = False
+    n_rest = int(rest.sum())
+    if n_rest < 20:
+        return math.nan, math.nan, 0.0, n_rest
+    u = rec.u_v
+    du = np.diff(u)
+    both = rest[1:] & rest[:-1]
+    sigma_u = float(1.4826 * np.median(np.abs(du[both])) / math.sqrt(2.0)) if both.any() else 0.0
+    up, down = u[rest & (u > 0)], -u[rest & (u < 0)]
+    bp = float(np.percentile(up, 95)) if up.size >= 10 else math.nan
+    bn = float(np.percentile(down, 95)) if down.size >= 10 else math.nan
+    return bp, bn, sigma_u, n_rest
 
 
 def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResult:
@@ -834,6 +861,15 @@ def fit_stage(rec: StageRecording, options: FitOptions | None = None) -> FitResu
                 f"{key} is poorly determined: {val:.4g} ± {ci95[key]:.2g} (95%, {100 * ci95[key] / val:.1f}% > "
                 f"{100 * opt.warn_relative_ci_dynamics:g}%); excite with more acceleration (multisine) or longer"
             )
+    if diag is not None:
+        bp, bn, sigma_u, n_rest = _breakaway(rec, ee, opt)
+        diag = dataclasses.replace(diag, breakaway_pos_v=bp, breakaway_neg_v=bn, rest_samples=n_rest)
+        for label, level, slide in (("+", bp, fric["coulomb_pos_v"]), ("−", bn, fric["coulomb_neg_v"])):
+            if math.isfinite(level) and level - slide > max(0.1 * slide, 6.0 * sigma_u, opt.warn_absolute_ci_v):
+                notes.append(
+                    f"the stage stays at rest pushed {label} with u up to {level:.3g} V, above its sliding friction "
+                    f"{slide:.3g} V: stiction or Stribeck friction, which the model lacks (it breaks away too early)"
+                )
     for note in notes:
         warnings.warn(f"{name}: {note}", IdentificationWarning, stacklevel=2)
 
@@ -1197,6 +1233,9 @@ class StageDiagnostics:
     noise_ratio: float
     whiteness_q: float
     whiteness_p: float
+    breakaway_pos_v: float = 0.0  #: 0: not measured (no rest phase)
+    breakaway_neg_v: float = 0.0
+    rest_samples: int = 0
 
 
 @dataclass(frozen=True)
@@ -1273,10 +1312,11 @@ def identified_stage(ident: Identification, digits: int = 6) -> IdentifiedStage:
 def _stage_diagnostics(d: Diagnostics | None) -> StageDiagnostics | None:
     if d is None:
         return None
-    return StageDiagnostics(**{
+    vals: dict[str, Any] = {
         k: float(f"{getattr(d, k):.4g}") if math.isfinite(getattr(d, k)) else 0.0
-        for k in StageDiagnostics.__dataclass_fields__
-    })
+        for k in StageDiagnostics.__dataclass_fields__ if k != "rest_samples"
+    }
+    return StageDiagnostics(**vals, rest_samples=int(d.rest_samples))
 
 
 def report_dict(results: Mapping[str, Identification], source: str = "") -> dict[str, Any]:
