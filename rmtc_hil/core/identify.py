@@ -938,6 +938,30 @@ def _levenberg_marquardt(
     return x
 
 
+def _stretch_bootstrap(J: FloatArray, r: FloatArray, starts: IntArray, draws: int = 400) -> FloatArray:
+    """Block bootstrap with the one-way stretches as blocks, on the linearised estimate: the covariance
+    of (Σ_b JᵀJ)⁻¹ Σ_b Jᵀr over resamples b of the stretches (deterministic: a fixed seed)."""
+    k = len(starts)
+    m = J.shape[1]
+    if k < 3:
+        return np.zeros((m, m))
+    scale = np.sqrt((J**2).mean(axis=0))
+    scale[scale == 0] = 1.0
+    Js = J / scale
+    jtj = np.add.reduceat(Js[:, :, None] * Js[:, None, :], starts, axis=0).reshape(k, m * m)
+    jtr = np.add.reduceat(Js * r[:, None], starts, axis=0)
+    rng = np.random.default_rng(12345)
+    counts = rng.multinomial(k, np.full(k, 1.0 / k), size=draws).astype(np.float64)
+    A = (counts @ jtj).reshape(draws, m, m)
+    g = counts @ jtr
+    try:
+        d = np.linalg.solve(A, g[:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:
+        return np.zeros((m, m))
+    cov: FloatArray = np.cov(d, rowvar=False) / np.outer(scale, scale)
+    return cov
+
+
 def _fit_output_error(
     rec: StageRecording, stretches: list[tuple[int, int, int]], a0: float, fixed: float | None,
     d_range: tuple[float, float], d_start: float | None = None,
@@ -1036,7 +1060,13 @@ def _refine(
         jq.append(-(r_at(a, d_hi * T) - r_at(a, d_lo * T)) / (d_hi - d_lo))
     J = np.column_stack([A, *jq])
     lags = 20
-    cov = _sandwich(J, r, lags)
+    cov_hac = _sandwich(J, r, lags)
+    cov_boot = _stretch_bootstrap(J, r, oe.starts)
+    # the larger of the two per parameter (correlations from the HAC one): the bootstrap over whole
+    # stretches also sees what differs between stretches (which ones the noise let through, drift)
+    sd = np.sqrt(np.maximum(np.maximum(np.diag(cov_hac), np.diag(cov_boot)), 0.0))
+    sd_hac = np.sqrt(np.maximum(np.diag(cov_hac), 1e-300))
+    cov = cov_hac * np.outer(sd / sd_hac, sd / sd_hac)
     b, P, Q = (float(v) for v in p)
     D = np.zeros((4, J.shape[1]))
     D[0, 0] = -1.0 / b**2
@@ -1045,8 +1075,12 @@ def _refine(
     D[3, 0], D[3, 2] = -Q / b**2, 1.0 / b
     cov_t = D @ cov @ D.T
     theta = np.array([1.0 / b, a / b, P / b, Q / b])
-    ci = Z95 * np.sqrt(np.maximum(np.diag(cov_t), 0.0))
-    delay_ci = Z95 * T * math.sqrt(max(float(cov[4, 4]), 0.0)) if fixed is None else 0.0
+    # the variances rest on a few dozen stretches: Student's t with (stretches − parameters) degrees of freedom
+    from scipy.stats import t as student_t
+
+    q95 = float(student_t.ppf(0.975, max(oe.n_seg - J.shape[1], 1)))
+    ci = q95 * np.sqrt(np.maximum(np.diag(cov_t), 0.0))
+    delay_ci = q95 * T * math.sqrt(max(float(cov[4, 4]), 0.0)) if fixed is None else 0.0
     if fixed is None and delay / T > d_max - 0.02:
         notes.append(
             f"the input delay comes out at the end of the searched range ({delay / T:.2f} periods): a longer "
