@@ -39,9 +39,15 @@ class Stage:
         return np.array([self.h, self.c, self.coulomb_pos_v, self.coulomb_neg_v])
 
 
+def simulate_open_loop(stage: Stage, u_v: np.ndarray, seed: int = 3, noise_m: float = 1e-6,
+                       count_m: float = 1e-7, period_s: float = 1e-3) -> StageRecording:
+    """The stage driven by a given u (no controller), from rest at 0."""
+    return simulate(stage, None, [seed], noise_m=noise_m, count_m=count_m, period_s=period_s, u_open=u_v)[0]
+
+
 def simulate(
     stage: Stage,
-    plan: ExcitationPlan,
+    plan: ExcitationPlan | None,
     seeds: list[int] | range,
     *,
     noise_m: float = 1e-6,
@@ -51,17 +57,26 @@ def simulate(
     sweep_only: bool = False,
     substeps: int = 4,
     noise: np.ndarray | None = None,
+    u_open: np.ndarray | None = None,
 ) -> list[StageRecording]:
-    """One closed-loop recording per seed (the plan's excitation law against ``stage``)."""
+    """One closed-loop recording per seed (the plan's excitation law against ``stage``), or, with
+    ``u_open`` (and no plan), the stage driven by that u."""
     T = period_s
     hs = T / substeps
     S = len(seeds)
-    n = math.floor(plan.total_s / T + 1e-9)
+    if plan is None:
+        if u_open is None:
+            raise ValueError("simulate: give a plan or u_open")
+        n = len(u_open)
+        centre = 0.0
+    else:
+        n = math.floor(plan.total_s / T + 1e-9)
+        centre = plan.centre_m
     t = np.arange(n) * T
-    ref = np.array([plan.reference(float(x)) for x in t])
-    ms = np.zeros(n) if sweep_only else np.array([plan.multisine_v(float(x)) for x in t])
-    sgn_rd = np.sign(ref[:, 1])
-    ff = plan.ff_h * ref[:, 2] + plan.ff_c * ref[:, 1] + plan.ff_coulomb_v * sgn_rd + ms
+    if plan is not None:
+        ref = np.array([plan.reference(float(x)) for x in t])
+        ms = np.zeros(n) if sweep_only else np.array([plan.multisine_v(float(x)) for x in t])
+        ff = plan.ff_h * ref[:, 2] + plan.ff_c * ref[:, 1] + plan.ff_coulomb_v * np.sign(ref[:, 1]) + ms
     if noise is None:
         noise = np.stack([np.random.default_rng(s).standard_normal(n) for s in seeds], axis=1) * noise_m
 
@@ -72,7 +87,6 @@ def simulate(
     E = expm(aug * hs)
     a11, a12, b1 = E[0, 0], E[0, 1], E[0, 2]
     a21, a22, b2 = E[1, 0], E[1, 1], E[1, 2]
-    centre = plan.centre_m
     cs_pos = stage.coulomb_pos_v + stage.stribeck_v
     cs_neg = stage.coulomb_neg_v + stage.stribeck_v
     vs2 = stage.stribeck_speed_mps**2
@@ -98,8 +112,11 @@ def simulate(
         if k > 0:
             v_hat = 0.3 * v_hat + 0.7 * (ym - y_prev) / T
         y_prev = ym
-        u = plan.kp_v_per_m * (ref[k, 0] - ym) + plan.kd_v_per_mps * (ref[k, 1] - v_hat) + ff[k]
-        u = np.clip(u, -plan.u_max_v, plan.u_max_v)
+        if plan is None:
+            u = np.full(S, float(u_open[k]))  # type: ignore[index]
+        else:
+            u = plan.kp_v_per_m * (ref[k, 0] - ym) + plan.kd_v_per_mps * (ref[k, 1] - v_hat) + ff[k]
+            u = np.clip(u, -plan.u_max_v, plan.u_max_v)
         u_rec[k] = u
         u_hist[k] = u
         for j in range(substeps):

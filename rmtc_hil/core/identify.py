@@ -83,7 +83,7 @@ class FitOptions:
     max_span_m: float = 2.0  #: a position span above this: y is not in metres (µm, mm?)
     max_noise_m: float = 1e-4  #: an encoder noise above this: y is not in metres, or not a position
     diagnostic_t: float = 6.0  #: |t| of a residual-diagnostic term above this: flagged
-    diagnostic_share: float = 0.02  #: ... when the term also explains this fraction of the input's rms
+    diagnostic_share: float = 0.005  #: ... when the term also explains this fraction of the input's rms
 
     def __post_init__(self) -> None:
         if not self.filter_half_width_s > 0:
