@@ -938,6 +938,21 @@ def _levenberg_marquardt(
     return x
 
 
+def _effective_blocks(J: FloatArray, r: FloatArray, starts: IntArray, D: FloatArray) -> FloatArray:
+    """Per output (rows of D), the effective number of stretches its variance rests on: with φ_s the
+    stretch's influence D·(JᵀJ)⁻¹·J_sᵀr_s, (Σ φ_s²)² / Σ φ_s⁴ (Kish): the number of stretches when
+    all contribute alike, fewer when a few carry the information (sweeps alone: H)."""
+    scale = np.sqrt((J**2).mean(axis=0))
+    scale[scale == 0] = 1.0
+    Js = J / scale
+    jtr = np.add.reduceat(Js * r[:, None], starts, axis=0)  # (stretches, m)
+    infl = (np.linalg.pinv(Js.T @ Js) @ jtr.T).T / scale  # (stretches, m), unscaled parameters
+    phi2 = (infl @ D.T) ** 2
+    den = (phi2**2).sum(axis=0)
+    out: FloatArray = np.where(den > 0, phi2.sum(axis=0) ** 2 / np.where(den > 0, den, 1.0), float(len(starts)))
+    return out
+
+
 def _stretch_bootstrap(J: FloatArray, r: FloatArray, starts: IntArray, draws: int = 400) -> FloatArray:
     """Block bootstrap with the one-way stretches as blocks, on the linearised estimate: the covariance
     of (Σ_b JᵀJ)⁻¹ Σ_b Jᵀr over resamples b of the stretches (deterministic: a fixed seed)."""
@@ -1076,11 +1091,15 @@ def _refine(
     cov_t = D @ cov @ D.T
     theta = np.array([1.0 / b, a / b, P / b, Q / b])
     # the variances rest on a few dozen stretches: Student's t with (stretches − parameters) degrees of freedom
+    # and some rest on fewer (sweeps alone: H on the few with acceleration): per output, the effective
+    # number of stretches (Kish, from each stretch's influence) less the parameters sets the degrees.
     from scipy.stats import t as student_t
 
-    q95 = float(student_t.ppf(0.975, max(oe.n_seg - J.shape[1], 1)))
-    ci = q95 * np.sqrt(np.maximum(np.diag(cov_t), 0.0))
-    delay_ci = q95 * T * math.sqrt(max(float(cov[4, 4]), 0.0)) if fixed is None else 0.0
+    rows = np.vstack([D, np.eye(J.shape[1])[4:5]]) if fixed is None else D
+    n_eff = _effective_blocks(J, r, oe.starts, rows)
+    q95 = student_t.ppf(0.975, np.maximum(np.minimum(n_eff, oe.n_seg) - J.shape[1], 1.0))
+    ci = q95[:4] * np.sqrt(np.maximum(np.diag(cov_t), 0.0))
+    delay_ci = float(q95[4]) * T * math.sqrt(max(float(cov[4, 4]), 0.0)) if fixed is None else 0.0
     if fixed is None and delay / T > d_max - 0.02:
         notes.append(
             f"the input delay comes out at the end of the searched range ({delay / T:.2f} periods): a longer "
