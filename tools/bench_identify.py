@@ -8,6 +8,9 @@
 - ``zoh``: the same fit with the ZOH ignored (u treated as a point sample): the bias it causes.
 - ``closed_loop_bias``: mean error over seeds for σ = 1, 5, 20 µm (the PD feeds encoder noise into
   u, which is correlated with the noise in the filtered regressors): bias ± its standard error.
+- ``robust`` (``--robust``, alone): the identification bars against the independent plant of
+  tests/indep_plant.py (coverage of the 95 % intervals at σ = 1 µm with and without multisine,
+  σ = 5 µm, an undeclared one-period delay, a spring, Stribeck friction).
 - ``emulator`` (``--emulator``): the on-bus experiment (CiA 402 drive objects, in-process emulator,
   76/9.5 nm counts, torque in 3.33 mV steps), 20 s per stage, real time.
 
@@ -32,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rmtc_hil.core.excitation import ExcitationLimits, design_excitation, simulate_excitation  # noqa: E402
-from rmtc_hil.core.identify import FitOptions, ZohMode, fit_stage, validate  # noqa: E402
+from rmtc_hil.core.identify import FitOptions, ZohMode, fit_stage, identify, validate  # noqa: E402
 from rmtc_hil.core.plant import Encoder, MassDamperPlant, StageParams  # noqa: E402
 
 KEYS = ("h", "c", "coulomb_pos_v", "coulomb_neg_v")
@@ -167,13 +170,70 @@ def bench_emulator(seconds: float) -> dict[str, Any]:
     return out
 
 
+def bench_robust(seeds: int) -> dict[str, Any]:
+    """The identification bars against the independent plant of tests/indep_plant.py."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import dataclasses
+
+    from indep_plant import Stage, simulate
+
+    stages = {"paper_bottom": Stage(0.2020, 2.25, 0.11, 0.13), "paper_top": Stage(0.1665, 1.35, 0.09, 0.29),
+              "coarse_like": Stage(0.35, 3.1, 0.17, 0.21)}
+    plans = {k: design_excitation(CASES[k][1], CASES[k][2], 20.0) for k in stages}
+
+    def run(case: str, stage: Any, n: int, **kw: Any) -> dict[str, Any]:
+        recs = simulate(stage, plans[case], range(n), **kw)
+        fits = [fit_stage(r) for r in recs]
+        est = np.array([[f.value(k) for k in KEYS] for f in fits])
+        ci = np.array([[f.ci95[k] for k in KEYS] for f in fits])
+        err = est / stage.truth - 1
+        worst = np.abs(err).max(axis=1)
+        return {
+            "coverage": {k: float(np.mean(np.abs(est - stage.truth)[:, i] <= ci[:, i])) for i, k in enumerate(KEYS)},
+            "max_abs_err_pct": {k: round(100 * float(np.abs(err[:, i]).max()), 4) for i, k in enumerate(KEYS)},
+            "mean_ci95_pct": {k: round(100 * float((ci / stage.truth)[:, i].mean()), 4) for i, k in enumerate(KEYS)},
+            "delay_periods": [round(f.input_delay_s / T_S, 3) for f in fits],
+            "seeds_warned": int(sum(bool(f.warnings) for f in fits)),
+            "seeds_within_2pct_or_warned": int(sum(w <= 0.02 or bool(f.warnings) for w, f in zip(worst, fits,
+                                                                                                   strict=True))),
+            "warnings_seed0": list(fits[0].warnings),
+        }
+
+    out: dict[str, Any] = {"seeds": seeds}
+    for case in ("paper_bottom", "paper_top"):
+        for so in (False, True):
+            out[f"{case}/sigma_1um/{'sweeps_only' if so else 'sweeps_multisine'}"] = run(
+                case, stages[case], seeds, noise_m=1e-6, sweep_only=so)
+        out[f"{case}/sigma_5um"] = run(case, stages[case], seeds, noise_m=5e-6)
+    for case in ("coarse_like", "paper_top"):
+        out[f"{case}/delay_1_period"] = run(case, stages[case], min(seeds, 5), noise_m=1e-6, delay_periods=1.0)
+    base = stages["coarse_like"]
+    for label, st in (("spring_1_V_per_m", dataclasses.replace(base, spring_v_per_m=1.0)),
+                      ("stribeck_0.1V_20mmps", dataclasses.replace(base, stribeck_v=0.1, stribeck_speed_mps=0.02))):
+        rec = simulate(st, plans["coarse_like"], [0], noise_m=1e-6)[0]
+        ident = identify(rec)
+        out[f"coarse_like/{label}"] = {"warnings": list(ident.fit.warnings),
+                                       "fit_percent": ident.validation.fit_percent,
+                                       "refused": ident.refusal() is not None}
+    return out
+
+
+T_S = 1e-3
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--emulator", action="store_true", help="also run the on-bus experiment (real time)")
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--robust", action="store_true",
+                    help="only the bars against the independent plant (tests/indep_plant.py): coverage, 5 µm, "
+                         "undeclared delay, spring, Stribeck")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
+    if args.robust:
+        print(json.dumps({"robust": bench_robust(args.seeds)}))
+        return 0
     result: dict[str, Any] = {"seeds": args.seeds, "sim": bench_sim(args.seeds), "zoh": bench_zoh(),
                               "closed_loop_bias": bench_bias(args.seeds)}
     if args.emulator:

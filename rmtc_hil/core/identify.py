@@ -14,13 +14,46 @@ Method (docs/identification.md):
 3. **Friction** enters as two regressors s⁺ = [ẏ > 0] and −s⁻ = −[ẏ < 0], used only on samples whose
    whole kernel support moves in one direction with |ẏ| clearly above the noise (the sign of ẏ is
    then known and constant there, so h∗F = F exactly; stick phases and reversals are excluded).
-4. Ordinary least squares for θ = [H, c, C⁺, C⁻] on z = h∗u, Φ = [h″∗y, h′∗y, s⁺, −s⁻]; confidence
-   intervals from a heteroscedasticity-and-autocorrelation-consistent (Newey–West) covariance of
-   the residuals (the filtered residuals are correlated over the 2W kernel support, so the naive
-   s²(ΦᵀΦ)⁻¹ would be far too optimistic).
-5. :func:`validate` simulates the fitted model with :class:`~rmtc_hil.core.plant.MassDamperPlant`
+4. Ordinary least squares for θ = [H, c, C⁺, C⁻] on z = h∗u, Φ = [h″∗y, h′∗y, s⁺, −s⁻]. This
+   *equation-error* fit is only the starting point: in closed loop the PD feeds encoder noise into u,
+   so the noise in the filtered regressors is correlated with z, and with little planned acceleration
+   (sweeps alone, a stiff loop on a short stroke) the noise-driven acceleration dominates: H came out
+   biased by +15 % on the paper's top stage against an independent simulator, at any noise level.
+5. **Output error on one-way stretches** (:func:`_refine`). On each stretch where the stage moves one
+   way throughout (``moving`` runs, faster than ``stick_margin`` × the estimated fast velocity
+   fluctuation, at least ``min_segment_s`` long), the sampled position is exactly
+   y = b·(R_d u − C⁺·R[+] + C⁻·R[−]) + y₀ + v₀·φ(t − t₀), R_d the ZOH response of ÿ + aẏ = w with the
+   input delay d (a closed-form discretisation, :func:`_zoh_response`), y₀, v₀ per stretch (projected
+   out). For fixed (a, d) this is linear in (b, b·C⁺, b·C⁻); (a, d) are found by Levenberg–Marquardt
+   on the projected residual (variable projection). The regressors depend on u only, strictly before
+   the sample, and the residual is the encoder noise: no regressor noise, and in closed loop only a
+   small bias from projecting each stretch's free response out (it uses the whole stretch, whose
+   later u responds to the noise; seen as ≈ −0.03 % in H on 0.1 s stretches of the paper's top
+   stage, halved at the default 5·W = 0.25 s). The delay d is estimated (−0.5 … 2 periods) unless
+   :attr:`FitOptions.input_delay_s` gives it. Stretches whose residual is far above the others' are
+   dropped (a warning says how many).
+6. **Intervals**: the covariance of (b, b·C⁺, b·C⁻, a, d) is the larger (per parameter) of a
+   Newey–West sandwich and a block bootstrap over whole stretches (the blocks: which stretches the
+   noise let through, their differences); mapped to θ by the delta method; the 95 % half-width uses
+   Student's t with, per output, the effective number of stretches its variance rests on (Kish, from
+   each stretch's influence) less the parameters — few when a handful of stretches carry it (H from
+   sweeps alone).
+7. **Diagnostics** (:class:`Diagnostics`): the fit is repeated with a spring column (−y) and a
+   low-speed friction column (−sgn ẏ·e^{−|ẏ|/v₁}); a term with |t| > ``diagnostic_t`` that is at least
+   ``diagnostic_share`` of the rms input is a warning (position dependence: a spring; velocity
+   dependence: Stribeck). The residual's Ljung–Box Q and its ratio to the encoder noise (≈ 1 for a
+   model that explains the data) flag any other mismatch; the u the stage stays at rest under is
+   compared with the sliding friction (above it: stiction/Stribeck, which the fit's stretches never see).
+8. :func:`validate` simulates the fitted model with :class:`~rmtc_hil.core.plant.MassDamperPlant`
    driven by the recorded u from the measured initial state and reports MATLAB-compare-style fit
-   percentages, 100·(1 − ‖y − ŷ‖/‖y − ȳ‖), for position and velocity.
+   percentages, 100·(1 − ‖y − ŷ‖/‖y − ȳ‖), for position and velocity; :meth:`Identification.refusal`
+   says why a fit below :attr:`FitOptions.min_fit_percent` must not be used.
+
+Before any of this :func:`check_units` refuses t not in seconds (a period above 0.1 s) and y not in
+metres (a span above 2 m, or an encoder noise above 0.1 mm), and the kernel fit's direction check
+tells "velocity never reverses" from "no one-way stretch is long enough". When no stretch is fast
+enough for step 5 (high noise on a stiff, short-stroke loop) the kernel fit's values are returned with
+a warning that says they may be off by several %.
 
 A constant offset in u (gravity, amplifier offset) cannot be told apart from asymmetric friction
 (s⁺ + s⁻ = 1 on every sample used): it shows up as C⁺ − C⁻.
@@ -48,6 +81,8 @@ IntArray = NDArray[np.intp]
 
 PARAM_NAMES: tuple[str, ...] = ("h", "c", "coulomb_pos_v", "coulomb_neg_v")
 Z95 = 1.959963984540054
+#: the fewest degrees of freedom the intervals' t quantile takes (the Kish count is itself noisy)
+MIN_T_DOF = 8.0
 
 
 class IdentificationWarning(UserWarning):
@@ -1097,7 +1132,7 @@ def _refine(
 
     rows = np.vstack([D, np.eye(J.shape[1])[4:5]]) if fixed is None else D
     n_eff = _effective_blocks(J, r, oe.starts, rows)
-    q95 = student_t.ppf(0.975, np.maximum(np.minimum(n_eff, oe.n_seg) - J.shape[1], 1.0))
+    q95 = student_t.ppf(0.975, np.clip(n_eff - J.shape[1], MIN_T_DOF, max(oe.n_seg - J.shape[1], MIN_T_DOF)))
     ci = q95[:4] * np.sqrt(np.maximum(np.diag(cov_t), 0.0))
     delay_ci = float(q95[4]) * T * math.sqrt(max(float(cov[4, 4]), 0.0)) if fixed is None else 0.0
     if fixed is None and delay / T > d_max - 0.02:
