@@ -248,3 +248,18 @@ def test_a_bad_validation_fit_is_refused_unless_forced(tmp_path: Path, capsys: p
     assert data["validation_ok"] is False
     assert any("written anyway (--force)" in w for w in data["warnings"])
     assert data["diagnostics"]["spring_v_per_m"] == pytest.approx(20.0, rel=0.2)
+
+
+@pytest.mark.slow
+def test_a_drifting_frictionless_stage_is_not_refused() -> None:
+    """No friction, light damping: the open-loop simulated position drifts away (a low position fit)
+    although the parameters are right; the velocity fit keeps it from being refused."""
+    stage = Stage(0.1665, 0.2, 0.0, 0.0)
+    plan = design_excitation(StageParams.from_h_c(0.15, 0.3, 0.0, 0.0), ExcitationLimits((-1e-3, 1e-3), 3.0, 0.05))
+    rec = simulate(stage, plan, [0], noise_m=1e-6)[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = identify(rec)
+    assert ident.validation.fit_percent < 50.0 < ident.validation.fit_percent_velocity
+    assert ident.refusal() is None
+    assert ident.fit.h == pytest.approx(stage.h, rel=5e-3) and ident.fit.c == pytest.approx(stage.c, rel=5e-3)

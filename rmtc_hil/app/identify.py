@@ -24,8 +24,9 @@ Keys per stage (those before ``input_delay_ci95_s`` keep their earlier meaning):
   *estimated* with the parameters unless ``--input-delay`` gives it (on the bus: the configured drive
   timing, as before); it may come out slightly negative (u recorded late);
 - ``input_delay_ci95_s``: its 95 % half-width (0 when given); ``input_delay_estimated``: whether it was;
-- ``validation_ok``: the validation position fit reached the threshold (50 %); below it identify
-  exits 2 and writes nothing, unless ``--force`` (then false here, and a warning says so);
+- ``validation_ok``: the better of the validation fits (position, velocity) reached the threshold
+  (50 %); below it identify exits 2 and writes nothing, unless ``--force`` (then false here, and a
+  warning says so);
 - ``diagnostics`` (when the output-error fit ran): ``spring_v_per_m`` and ``spring_t`` (a force
   k·y the residual asks for, its t statistic), ``stribeck_v``, ``stribeck_speed_mps``, ``stribeck_t``
   (extra friction near rest, ΔC·e^{−|ẏ|/v₁}), ``residual_rms_m`` (output-error position residual),

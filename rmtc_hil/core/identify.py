@@ -113,7 +113,7 @@ class FitOptions:
     warn_relative_ci_dynamics: float = 0.02  #: warn when the 95 % half-width of H or c exceeds this fraction
     min_segment_s: float | None = None  #: shortest one-way stretch the output-error fit uses (None: 5·W)
     stick_margin: float = 4.0  #: the output-error fit uses stretches faster than this many velocity fluctuations
-    min_fit_percent: float = 50.0  #: validation position fit below this: refused (unless forced)
+    min_fit_percent: float = 50.0  #: the better validation fit (position, velocity) below this: refused
     max_period_s: float = 0.1  #: a sample period above this: t is not in seconds (ms?)
     max_span_m: float = 2.0  #: a position span above this: y is not in metres (µm, mm?)
     max_noise_m: float = 1e-4  #: an encoder noise above this: y is not in metres, or not a position
@@ -1255,8 +1255,11 @@ class Identification:
 
     @property
     def validation_ok(self) -> bool:
-        """The simulated model follows the measurement (position fit ≥ ``FitOptions.min_fit_percent``)."""
-        return bool(self.validation.fit_percent >= self.fit.options.min_fit_percent)
+        """The simulated model follows the measurement: the better of the position and the velocity fit
+        reaches ``FitOptions.min_fit_percent`` (the velocity one, because a frictionless stage's
+        simulated position drifts away even with the right parameters)."""
+        best = max(self.validation.fit_percent, self.validation.fit_percent_velocity)
+        return bool(best >= self.fit.options.min_fit_percent)
 
     def refusal(self) -> str | None:
         """Why this identification should not be used (None: nothing against it)."""
@@ -1264,9 +1267,9 @@ class Identification:
             return None
         return (
             f"{self.fit.name}: the identified model does not describe the data: simulated with the recorded u it "
-            f"fits the measured position to {self.validation.fit_percent:.1f} % (threshold "
-            f"{self.fit.options.min_fit_percent:g} %); unmodelled forces (a spring, Stribeck friction, a bump), a "
-            "wrong delay or bad data"
+            f"fits the measured position to {self.validation.fit_percent:.1f} % and the velocity to "
+            f"{self.validation.fit_percent_velocity:.1f} % (threshold {self.fit.options.min_fit_percent:g} % for the "
+            "better one); unmodelled forces (a spring, Stribeck friction, a bump), a wrong delay or bad data"
         )
 
     def to_dict(self) -> dict[str, Any]:
