@@ -988,12 +988,16 @@ def _effective_blocks(J: FloatArray, r: FloatArray, starts: IntArray, D: FloatAr
     return out
 
 
-def _stretch_bootstrap(J: FloatArray, r: FloatArray, starts: IntArray, draws: int = 400) -> FloatArray:
+def _stretch_bootstrap(
+    J: FloatArray, r: FloatArray, starts: IntArray, positive: BoolArray, draws: int = 400
+) -> FloatArray:
     """Block bootstrap with the one-way stretches as blocks, on the linearised estimate: the covariance
-    of (Σ_b JᵀJ)⁻¹ Σ_b Jᵀr over resamples b of the stretches (deterministic: a fixed seed)."""
+    of (Σ_b JᵀJ)⁻¹ Σ_b Jᵀr over resamples b of the stretches, drawn within each direction (every
+    resample keeps both friction levels identifiable; deterministic: a fixed seed)."""
     k = len(starts)
     m = J.shape[1]
-    if k < 3:
+    n_pos = int(positive.sum())
+    if n_pos < 2 or k - n_pos < 2:
         return np.zeros((m, m))
     scale = np.sqrt((J**2).mean(axis=0))
     scale[scale == 0] = 1.0
@@ -1001,7 +1005,9 @@ def _stretch_bootstrap(J: FloatArray, r: FloatArray, starts: IntArray, draws: in
     jtj = np.add.reduceat(Js[:, :, None] * Js[:, None, :], starts, axis=0).reshape(k, m * m)
     jtr = np.add.reduceat(Js * r[:, None], starts, axis=0)
     rng = np.random.default_rng(12345)
-    counts = rng.multinomial(k, np.full(k, 1.0 / k), size=draws).astype(np.float64)
+    counts = np.zeros((draws, k))
+    for group in (np.flatnonzero(positive), np.flatnonzero(~positive)):
+        counts[:, group] = rng.multinomial(len(group), np.full(len(group), 1.0 / len(group)), size=draws)
     A = (counts @ jtj).reshape(draws, m, m)
     g = counts @ jtr
     try:
@@ -1064,7 +1070,21 @@ def _refine(
     v_fluct = velocity_fluctuation(rec, ee.moving, ee.sigma_n, opt)
     v_thr = max(ee.v_thr, opt.stick_margin * v_fluct)
     stretches, longest = _one_way_stretches(ee, margin, min_len, v_thr)
-    if not stretches or not any(d > 0 for *_, d in stretches) or not any(d < 0 for *_, d in stretches):
+
+    def both_ways(st: list[tuple[int, int, int]]) -> bool:
+        return any(d > 0 for *_, d in st) and any(d < 0 for *_, d in st)
+
+    if not both_ways(stretches) and opt.min_segment_s is None:
+        # shorter stretches (2·W) rather than none: a little more of the projection's bias
+        short = max(10, round(2 * opt.filter_half_width_s / T))
+        shorter, _ = _one_way_stretches(ee, margin, short, v_thr)
+        if both_ways(shorter):
+            notes.append(
+                f"only one-way stretches shorter than {min_len * T:.3g} s (down to {short * T:.3g} s) are fast enough "
+                "to use: the estimates may carry a small extra bias"
+            )
+            stretches, min_len = shorter, short
+    if not both_ways(stretches):
         why = (
             f"faster than {opt.stick_margin:g}× the velocity fluctuation ({v_fluct:.3g} m/s rms: the loop feeding "
             "encoder noise back; the stage may stick unseen during slower sweeps)"
@@ -1111,7 +1131,7 @@ def _refine(
     J = np.column_stack([A, *jq])
     lags = 20
     cov_hac = _sandwich(J, r, lags)
-    cov_boot = _stretch_bootstrap(J, r, oe.starts)
+    cov_boot = _stretch_bootstrap(J, r, oe.starts, oe.ind_pos[oe.idx[oe.starts]] > 0)
     # the larger of the two per parameter (correlations from the HAC one): the bootstrap over whole
     # stretches also sees what differs between stretches (which ones the noise let through, drift)
     sd = np.sqrt(np.maximum(np.maximum(np.diag(cov_hac), np.diag(cov_boot)), 0.0))
