@@ -51,9 +51,10 @@ Method (docs/identification.md):
 
 Before any of this :func:`check_units` refuses t not in seconds (a period above 0.1 s) and y not in
 metres (a span above 2 m, or an encoder noise above 0.1 mm), and the kernel fit's direction check
-tells "velocity never reverses" from "no one-way stretch is long enough". When no stretch is fast
-enough for step 5 (high noise on a stiff, short-stroke loop) the kernel fit's values are returned with
-a warning that says they may be off by several %.
+tells "velocity never reverses" from "no one-way stretch is long enough". When no stretch of 5·W is
+fast enough for step 5 (high noise on a stiff, short-stroke loop) stretches down to 2·W are used,
+with a warning; when none is left the kernel fit's values are returned with a warning that says they
+may be off by several %.
 
 A constant offset in u (gravity, amplifier offset) cannot be told apart from asymmetric friction
 (s⁺ + s⁻ = 1 on every sample used): it shows up as C⁺ − C⁻.
