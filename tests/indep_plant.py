@@ -102,13 +102,11 @@ def simulate(
     if abs(d_sub - delay_periods * substeps) > 1e-9:
         raise ValueError("delay_periods must be a multiple of 1/substeps")
     u_hist = np.zeros((n + 2, S))
-    v_true = np.empty((n, S))
     for k in range(n):
         ym = y + noise[k]
         if count_m > 0:
             ym = np.round(ym / count_m) * count_m
         y_meas[k] = ym
-        v_true[k] = v
         if k > 0:
             v_hat = 0.3 * v_hat + 0.7 * (ym - y_prev) / T
         y_prev = ym
@@ -140,5 +138,4 @@ def simulate(
             crossed = (v * v_new < 0.0) | hold
             v = np.where(crossed, 0.0, v_new)
             y = np.where(hold, y, y_new)
-    simulate.last_velocity = v_true  # type: ignore[attr-defined]
     return [StageRecording.from_arrays(t, u_rec[:, i], y_meas[:, i], "coarse") for i in range(S)]
