@@ -17,11 +17,7 @@ SCOPE = ("rmtc_hil/edge", "rmtc_hil/app", "rmtc_hil/cli.py")
 
 #: files (or a directory: everything below it) left out for now. They are being edited elsewhere, in
 #: parallel; remove each entry from this set once that work is done (and its docstrings are in).
-EXCLUDED: set[str] = {
-    "rmtc_hil/app/identify.py",
-    "rmtc_hil/app/report.py",
-    "rmtc_hil/app/reproduce.py",
-}
+EXCLUDED: set[str] = set()
 
 
 def _excluded(rel: str) -> bool:
@@ -72,17 +68,11 @@ def test_scope_is_not_empty() -> None:
     assert "rmtc_hil/cli.py" in files
     assert any(r.startswith("rmtc_hil/edge/") for r in files)
     assert any(r.startswith("rmtc_hil/app/") for r in files)
-    # the telemetry edge, the daemon and the simulator are done: scanned, every file of them
-    telemetry = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "rmtc_hil/edge/telemetry").rglob("*.py"))
-    assert telemetry
-    for rel in [*telemetry, "rmtc_hil/app/daemon.py", "rmtc_hil/app/simulate.py"]:
-        assert rel in files, rel
-    # the rest of EXCLUDED is still left out (app/tune.py is done: scanned)
-    assert "rmtc_hil/app/tune.py" in files
-    remaining = {"rmtc_hil/app/identify.py", "rmtc_hil/app/report.py", "rmtc_hil/app/reproduce.py"}
-    assert remaining == EXCLUDED
-    for rel in remaining:
-        assert rel not in files, rel
+    # every file of the edges and the app is scanned: nothing is excluded any more
+    assert not EXCLUDED
+    every = sorted(p.relative_to(ROOT).as_posix() for top in ("rmtc_hil/edge", "rmtc_hil/app")
+                   for p in (ROOT / top).rglob("*.py"))
+    assert every and all(rel in files for rel in every)
 
 
 def test_the_scan_finds_what_it_must() -> None:

@@ -221,6 +221,7 @@ def read_recording(path: str | Path, stage: str | None = None) -> dict[str, Stag
 def fit_all(
     recordings: Mapping[str, StageRecording], options: FitOptions | None = None
 ) -> dict[str, Identification]:
+    """Fit every stage of ``recordings`` (name -> its Identification); the fits' warnings go to the log."""
     out: dict[str, Identification] = {}
     for name, rec in recordings.items():
         with warnings.catch_warnings(record=True) as caught:
@@ -232,6 +233,8 @@ def fit_all(
 
 
 def render_yaml(results: Mapping[str, Identification], source: str) -> str:
+    """The YAML `identify --out` writes and `tune` reads: per stage the plant, (a, b), H, c, C±,
+    their intervals, the delay, the fits and the diagnostics."""
     lines = [
         f"# rmtc-hil identify ({datetime.datetime.now(datetime.UTC).isoformat(timespec='seconds')}), from {source}",
         "# Model H·ÿ + c·ẏ = u − C_f·sgn(ẏ) (u in volts of the control law); a = c/H, b = 1/H.",
@@ -388,6 +391,7 @@ def _options(
 
 
 def run_offline(args: argparse.Namespace) -> int:
+    """`identify --recording FILE`: fit a CSV or .rrd recording; exit 0, 2 on bad input or a refused fit."""
     recordings = read_recording(args.recording, args.stage)
     results = fit_all(recordings, _options(args))
     return _emit(args, results, recordings, str(args.recording))
@@ -417,6 +421,7 @@ class HoldPd:
         self._v = 0.0
 
     def step(self, y_m: float) -> float:
+        """The holding effort [V] for the measured position ``y_m`` [m] (a PD about the first position seen)."""
         if self.target is None:
             self.target, self._prev = y_m, y_m
         self._v = 0.3 * self._v + 0.7 * (y_m - self._prev) / self.period_s
@@ -466,6 +471,7 @@ class BusExperiment:
         self._seq = group.sequences()
 
     def cycle(self, k: int, now_ns: int) -> None:
+        """One cycle of the experiment: SYNC, the in-process peer, the frames, each drive's effort, the record."""
         g = self.group
         g.begin_cycle(now_ns)
         if self.peer is not None:
@@ -496,6 +502,7 @@ class BusExperiment:
             self.stop()
 
     def recording(self) -> StageRecording:
+        """What was recorded of the excited stage so far (t, u, y)."""
         n = min(self.count, self.n)
         return StageRecording.from_arrays(self.t[:n], self.u[:n], self.y[:n], self.stage)
 
@@ -530,6 +537,7 @@ def _stage_setup(
 
 
 def run_on_bus(args: argparse.Namespace) -> int:
+    """`identify CONFIG`: excite each stage on the config's bus (the others held), fit, emit; drives disabled."""
     from rmtc_hil.app.compose import bus_override
     from rmtc_hil.config.system import load_system, refuse_virtual_without_emulator
 
@@ -561,6 +569,7 @@ def run_on_bus(args: argparse.Namespace) -> int:
 
 
 def identify_with_warnings(rec: StageRecording, options: FitOptions) -> Identification:
+    """Fit one recording; its warnings go to the log."""
     return fit_all({rec.name: rec}, options)[rec.name]
 
 
@@ -651,6 +660,7 @@ def _term_signals() -> tuple[Any, ...]:
 
 # ------------------------------------------------------------------------------------------ run
 def run(args: argparse.Namespace) -> int:
+    """`rmtc-hil identify`: offline from a recording, or on the bus from CONFIG (exit 0, 2 on bad input)."""
     check_plot_format(getattr(args, "plot", None))
     if args.recording and args.config:
         raise UsageError("give either CONFIG (bus experiment) or --recording FILE (offline fit), not both")

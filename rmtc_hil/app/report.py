@@ -98,6 +98,7 @@ EXPERIMENT_FINE = StageParams.from_h_c(0.1665, 1.35, 0.09, 0.29)
 
 @dataclass(frozen=True)
 class MttData:
+    """§1: the damped and inertia MTTs, and the paper's printed equations beside the corrected ones."""
     damped: MinimumTimeTrajectory
     inertia: MinimumTimeTrajectory
     friction: MinimumTimeTrajectory  #: Remark 1 with f_c = 0.1 (normalised)
@@ -117,6 +118,7 @@ def _y14(a: float, b: float, ys: float, bracket: float, tau: FloatArray) -> Floa
 
 
 def mtt_data(a: float = 10.0, b: float = 5.0, distance_m: float = 0.1) -> MttData:
+    """§1's numbers for ÿ + aẏ = b·u over ``distance_m`` (the paper's (10, 5) and 0.1 m by default)."""
     damped = plan(a, b, distance_m)
     ts, tf, vs = damped.t_s, damped.t_f, damped.v_s
     ys = float(damped.sample(ts)[0])
@@ -143,6 +145,7 @@ def mtt_data(a: float = 10.0, b: float = 5.0, distance_m: float = 0.1) -> MttDat
 
 @dataclass(frozen=True)
 class SensitivityKey:
+    """A sensitivity run of §2: the case and the law."""
     case: int
     kind: ControllerKind
     error_rate: ErrorRateMode
@@ -151,6 +154,7 @@ class SensitivityKey:
 
 @dataclass
 class CasesData:
+    """§2: every law in each paper case (seed statistics), and the sensitivity runs."""
     stats: dict[tuple[int, ControllerKind], SeedStats]
     sensitivity: dict[SensitivityKey, SeedStats]
     ptos_continuous: tuple[float, float, float]  #: (y_l, Φ, k1) derived by continuity
@@ -166,6 +170,7 @@ def _with(sc: SingleStageScenario, rate: ErrorRateMode, delay: int) -> SingleSta
 
 
 def cases_data(seeds: Sequence[int]) -> CasesData:
+    """Run every law in each paper case over ``seeds`` (the vectorised engine)."""
     stats = {(c, k): seed_stats(run_batch(paper_case(c, k), seeds)) for c in CASES for k in SINGLE_KINDS}
     sens: dict[SensitivityKey, SeedStats] = {}
     for c in (3, 4):
@@ -208,6 +213,7 @@ def true_friction_input(result: SimResult) -> FloatArray:
 
 
 def friction_data(cases: CasesData) -> FrictionData:
+    """§2: how well ψ̂ reconstructs case 3's Coulomb friction while cruising, per RPC law."""
     psi_true: dict[ControllerKind, FloatArray] = {}
     cruise: dict[ControllerKind, float] = {}
     decel: dict[ControllerKind, float] = {}
@@ -232,6 +238,7 @@ def friction_data(cases: CasesData) -> FrictionData:
 
 @dataclass
 class DualData:
+    """§3: the dual stage without and with NMC, and the coarse stage alone."""
     no_nmc: SeedStats
     nmc: SeedStats
     coarse_alone: SeedStats  #: case 3 single stage with the dual's coarse law
@@ -245,6 +252,7 @@ class DualData:
 
 
 def dual_data(seeds: Sequence[int]) -> DualData:
+    """Run the paper's dual-stage case 3 with and without NMC, and its coarse law alone, over ``seeds``."""
     no = paper_dual_case3(False)
     alone = paper_case(3, no.coarse_controller, gains=no.coarse_gains)
     return DualData(
@@ -266,6 +274,7 @@ class SmoothReference:
     start_m: float = 0.0
 
     def sample(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The reference (y, ẏ, ÿ) at the times ``t`` [s]."""
         w, a = self.omega_rad_s, self.amplitude_m
         y = self.start_m + a * (1.0 - np.cos(w * t))
         v = a * w * np.sin(w * t)
@@ -292,6 +301,7 @@ class TrackingSetup:
 
 @dataclass
 class TrackingRun:
+    """§4: one law tracking the smooth reference over every seed, with its error statistics."""
     kind: ControllerKind
     t: FloatArray = field(repr=False)
     y_d: FloatArray = field(repr=False)
@@ -360,11 +370,13 @@ def track_reference(kind: ControllerKind, setup: TrackingSetup, seeds: Sequence[
 
 @dataclass
 class TrackingData:
+    """§4: the tracking setup and one run per law."""
     setup: TrackingSetup
     runs: dict[ControllerKind, TrackingRun]
 
 
 def tracking_data(seeds: Sequence[int], setup: TrackingSetup | None = None) -> TrackingData:
+    """Run every tracking law of §4 on ``setup`` (default: the experiment's) over ``seeds``."""
     s = setup or TrackingSetup()
     return TrackingData(s, {k: track_reference(k, s, seeds) for k in TRACKING_KINDS})
 
@@ -374,6 +386,7 @@ def tracking_data(seeds: Sequence[int], setup: TrackingSetup | None = None) -> T
 
 @dataclass(frozen=True)
 class Check:
+    """One verdict of §5: the claim, the measured value it is judged on, met or not, and the basis."""
     claim: str
     measured: str
     ok: bool
@@ -493,6 +506,7 @@ def checks(cases: CasesData, dual: DualData) -> list[Check]:
 
 @dataclass
 class Report:
+    """Everything `reproduce` computes: each section's data and the checks, for rendering."""
     seeds: tuple[int, ...]
     quick: bool
     mtt: MttData
@@ -707,6 +721,7 @@ ENVIRONMENT_PREFIX = "Environment of this run: "
 
 
 def render_markdown(rep: Report, env: dict[str, str] | None = None) -> str:
+    """The report's Markdown, every number taken from ``rep`` (``env``: the machine line)."""
     n = len(rep.seeds)
     lines: list[str] = []
     add = lines.append

@@ -87,5 +87,6 @@ def write_report(out: str | Path, *, quick: bool = False) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    """`rmtc-hil reproduce`: write the report, its figures and results.json into --out; exit 0."""
     write_report(args.out, quick=args.quick)
     return 0
