@@ -520,8 +520,9 @@ def test_cia402_bus_off_error_frame_trips_and_disables(recorder: BusRecorder) ->
     with build_system(cfg, realtime=False, source="test") as system:
         d = system.daemon
         d.stop_on_fault = True
-        service = d.peer
-        assert service is not None
+        emulator_peer = d.peer
+        assert emulator_peer is not None
+        service = emulator_peer.service
 
         def peer(now_ns: int) -> None:  # the in-process emulator, plus the error frame at cycle 100
             service(now_ns)
@@ -529,7 +530,7 @@ def test_cia402_bus_off_error_frame_trips_and_disables(recorder: BusRecorder) ->
                 injector.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, data=bytes(8), is_error_frame=True,
                                           is_extended_id=False))
 
-        d.peer = peer
+        d.peer = dataclasses.replace(emulator_peer, service=peer)
         d.submit("move", 0.05)
         result = system.run(duration_s=60.0, handle_signals=False)
         summary = d.summary()
