@@ -12,7 +12,10 @@ import logging
 import math
 import re
 import sys
+from pathlib import Path
 from typing import Any
+
+from rmtc_hil.errors import UsageError
 
 _log = logging.getLogger(__name__)
 _PREFIX = re.compile(r"^rmtc-hil(?: [\w-]+)?: ")
@@ -42,3 +45,26 @@ def info(message: str) -> None:
     ``logging.getLogger(__name__).info``). A leading ``rmtc-hil <command>: `` is dropped: the
     handler puts the command in front of every line."""
     _log.info("%s", _PREFIX.sub("", message, count=1))
+
+
+def claim_out_dir(out: Path, marker: str, header: str, what: str) -> None:
+    """Create ``out`` for a command's files, or accept it empty or holding that command's previous
+    output (its ``marker`` file starting with ``header``): never write into someone's directory
+    (``--out .`` in a project, ``--out ~``). ``what`` names the output in the one-line UsageError."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out: cannot create {out}: {exc.strerror or exc}") from None
+    if not out.is_dir():
+        raise UsageError(f"--out: {out} is not a directory")
+    existing = out / marker
+    if existing.exists():
+        try:
+            with existing.open(encoding="utf-8", errors="replace") as fh:
+                head = fh.readline()
+        except OSError:
+            head = ""
+        if not head.startswith(header):
+            raise UsageError(f"--out: {existing} exists and is not a {what}; choose an empty or new directory")
+    elif any(out.iterdir()):
+        raise UsageError(f"--out: {out} is not empty and holds no {what}; choose an empty or new directory")

@@ -14,7 +14,7 @@ import logging
 from pathlib import Path
 
 from rmtc_hil.app import progress
-from rmtc_hil.app.output import json_safe
+from rmtc_hil.app.output import claim_out_dir, json_safe
 from rmtc_hil.app.plots import save
 from rmtc_hil.app.report import (
     FULL_SEEDS,
@@ -36,23 +36,8 @@ REPORT_TITLE = "# Reproduction of the paper's simulation section"  #: the report
 def write_report(out: str | Path, *, quick: bool = False) -> Path:
     """Build the report and write it with its figures into ``out``; returns the report's path."""
     out_dir = Path(out)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"--out: cannot create {out_dir}: {exc.strerror or exc}") from None
-    if not out_dir.is_dir():
-        raise UsageError(f"--out: {out_dir} is not a directory")
-    existing = out_dir / REPORT_NAME
-    if existing.exists():  # never overwrite someone's README (`--out ""` or `--out .` in a project)
-        try:
-            head = existing.open(encoding="utf-8", errors="replace").readline()
-        except OSError:
-            head = ""
-        if not head.startswith(REPORT_TITLE):
-            raise UsageError(f"--out: {existing} exists and is not a reproduce report; choose an empty directory")
-    elif any(out_dir.iterdir()):  # a directory with other things in it (`--out /`, `--out ~`)
-        raise UsageError(f"--out: {out_dir} is not empty and holds no reproduce report; choose an empty or new "
-                         "directory")
+    # never overwrite someone's README (`--out ""` or `--out .` in a project, `--out ~`)
+    claim_out_dir(out_dir, REPORT_NAME, REPORT_TITLE, "reproduce report")
     n_seeds = QUICK_SEEDS if quick else FULL_SEEDS
     log.debug("%d seeds, into %s", n_seeds, out_dir)
     # one step per section of the report, one for the figures and the files

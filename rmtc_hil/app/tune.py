@@ -34,7 +34,7 @@ from typing import Any
 import yaml
 
 from rmtc_hil.app import progress
-from rmtc_hil.app.output import print_json
+from rmtc_hil.app.output import claim_out_dir, print_json
 from rmtc_hil.config.loader import build, read_yaml
 from rmtc_hil.core import tuning as tu
 from rmtc_hil.core.analysis import LoopAnalysis, Margins
@@ -359,24 +359,7 @@ def candidate_json(p: tu.TuneProblem, c: tu.Candidate, s: tu.CandidateScore | No
 
 def _check_out(out: Path) -> None:
     """Create ``out``, or accept it empty or holding only a previous tune output (like reproduce)."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"--out: cannot create {out}: {exc.strerror or exc}") from None
-    if not out.is_dir():
-        raise UsageError(f"--out: {out} is not a directory")
-    marker = out / "daemon.yaml"
-    if marker.exists():
-        try:
-            with marker.open(encoding="utf-8", errors="replace") as fh:
-                head = fh.readline()
-        except OSError:
-            head = ""
-        if not head.startswith(HEADER):
-            raise UsageError(f"--out: {marker} exists and is not a tune output; choose an empty or new directory")
-        return
-    if any(out.iterdir()):
-        raise UsageError(f"--out: {out} is not empty and holds no tune output; choose an empty or new directory")
+    claim_out_dir(out, "daemon.yaml", HEADER, "tune output")
 
 
 def _header(plant: PlantFile, what: str) -> str:
