@@ -413,6 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="timing preset instead of the family's (and of the identified delay)")
     p.add_argument("--delay", type=bounded_float(0.0, 0.1), default=None, metavar="S",
                    help="input delay (d + f)·T [s] (default: identified delay − lag, else the timing's)")
+    p.add_argument("--delay-samples", type=bounded_int(0, 10), default=None, metavar="N",
+                   help="the input delay in whole periods, N·T (instead of --delay)")
     p.add_argument("--lag", type=bounded_float(0.0, 0.1), default=None, metavar="S",
                    help="torque (current-loop) lag τ [s] (default: the timing's)")
     p.add_argument("--noise", type=bounded_float(0.0, 1e-3), default=None, metavar="M",

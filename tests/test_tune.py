@@ -370,3 +370,18 @@ def test_identified_delay_snaps_to_the_family_preset(tmp_path: Path) -> None:
     assert problem("--drive-timing", "ideal", delay_s=2.2e-3).timing is preset("ideal")
     lagged = problem("--lag", "0.5e-3", delay_s=1.2e-3).timing
     assert (lagged.input_delay_samples, lagged.input_delay_fraction, lagged.torque_lag_s) == (0, 0.7, 0.5e-3)
+
+
+def test_delay_samples_is_whole_periods_of_delay(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`tune --delay-samples N` (the interface's name) is `--delay N·T`; giving both is one error line."""
+    path = _plant_file(tmp_path, PAPER)
+
+    def timing(*argv: str) -> Any:
+        args = cli.build_parser().parse_args(["tune", str(path), *argv])
+        return app_tune._problem(args, app_tune.read_plant(str(path))).timing
+
+    by_samples = timing("--delay-samples", "2")
+    assert by_samples == timing("--delay", str(2 * T))
+    assert by_samples.input_delay_samples == 2 and by_samples.input_delay_fraction == 0.0
+    rc, err = _err(capsys, "tune", str(path), "--delay-samples", "1", "--delay", "0.001")
+    assert rc == 2 and "give --delay or --delay-samples, not both" in _one_line(err)

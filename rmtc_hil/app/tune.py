@@ -145,8 +145,13 @@ def _problem(args: argparse.Namespace, plant: PlantFile) -> tu.TuneProblem:
     preset_delay = base.input_delay_s(period) + (base.torque_lag_s if args.lag is None else args.lag)
     if found is not None and abs(found - preset_delay) <= max(plant.found_delay_ci95_s, DELAY_SNAP_PERIODS * period):
         found = None  # identification agrees with the family's preset: keep the preset (its structure, its name)
+    delay = args.delay
+    if getattr(args, "delay_samples", None) is not None:
+        if delay is not None:
+            raise UsageError("give --delay or --delay-samples, not both")
+        delay = args.delay_samples * period
     try:
-        timing = tu.timing_with(base, period, delay_s=args.delay, lag_s=args.lag, total_delay_s=found)
+        timing = tu.timing_with(base, period, delay_s=delay, lag_s=args.lag, total_delay_s=found)
         timing.validate_for(period)
     except ValueError as exc:
         raise UsageError(f"--delay/--lag: {str(exc).partition(': ')[2] or exc}") from None
