@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import errno
 from collections.abc import Iterator
 
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 
 from rmtc_hil.core.protocol import can_errors as ce
 from rmtc_hil.core.protocol.can_errors import BusCondition, BusState, decode_error_frame, next_bus_state
-from rmtc_hil.edge.transport import BusEventKind, CanTransport, FakeClock, raise_receive_buffer
+from rmtc_hil.edge.transport import BusEventKind, CanTransport, FakeClock, Frame, raise_receive_buffer
 from rmtc_hil.errors import BusError, FrameLengthError
 
 
@@ -214,3 +215,36 @@ def test_io_after_close_raises_bus_error(virtual_channel: str) -> None:
         tr.send(0x123, b"\x01")
     with pytest.raises(BusError, match="closed"):
         tr.poll()
+
+
+_MESSAGE_FIELDS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+                   "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+
+
+@given(arb=st.integers(0, 0x7FF), data=st.binary(max_size=8), remote=st.booleans(), ts=st.floats(0, 1e9))
+def test_frame_deepcopy_is_the_same_frame_with_its_own_payload(arb: int, data: bytes, remote: bool, ts: float) -> None:
+    # the virtual bus deep-copies every frame per receiver: Frame's copy must be python-can's, field for field
+    f = Frame(timestamp=ts, arbitration_id=arb, data=None if remote else data, is_extended_id=False,
+              is_remote_frame=remote, dlc=len(data), channel="vc", check=False)
+    ours, theirs = copy.deepcopy(f), can.Message.__deepcopy__(f, {})
+    assert type(ours) is Frame
+    for name in _MESSAGE_FIELDS:
+        assert getattr(ours, name) == getattr(theirs, name) == getattr(f, name), name
+    assert ours.data is not f.data
+    if ours.data:
+        ours.data[0] ^= 0xFF
+        assert f.data[0] != ours.data[0]  # the copy is independent
+
+
+def test_transport_sends_frames_a_virtual_receiver_sees_unchanged() -> None:
+    a = can.Bus(interface="virtual", channel="frame-copy", receive_own_messages=False)
+    b = can.Bus(interface="virtual", channel="frame-copy")
+    try:
+        t = CanTransport(a)
+        assert t.send(0x201, b"\x0f\x00\x10\x27")
+        msg = b.recv(1.0)
+        assert msg is not None and isinstance(msg, Frame)
+        assert (msg.arbitration_id, bytes(msg.data), msg.dlc, msg.is_rx) == (0x201, b"\x0f\x00\x10\x27", 4, True)
+    finally:
+        a.shutdown()
+        b.shutdown()

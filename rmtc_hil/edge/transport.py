@@ -58,6 +58,35 @@ DEFAULT_RCVBUF_BYTES = 4 << 20
 DEFAULT_MAX_CONSECUTIVE_TX_DROPS = 10
 _WAIT_SLICE_S = 0.0005  #: receive_until blocks in recv for at most this long at a time
 
+
+class Frame(can.Message):
+    """A ``can.Message`` whose deep copy copies its payload directly.
+
+    python-can's ``virtual`` bus deep-copies every frame once per receiving bus, and
+    ``Message.__deepcopy__`` copies the payload through :func:`copy.deepcopy`'s generic reduce
+    protocol: on this project's machines about 60 % of a virtual send, which the loop paid three
+    times a cycle for nothing. The copy made here is the same frame, field for field, with its own
+    ``bytearray``; every other interface never copies, so nothing changes there."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> Frame:
+        return Frame(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame,
+            is_error_frame=self.is_error_frame,
+            channel=self.channel,  # a str, an int or None: immutable
+            dlc=self.dlc,
+            data=bytearray(self.data),
+            is_fd=self.is_fd,
+            is_rx=self.is_rx,
+            bitrate_switch=self.bitrate_switch,
+            error_state_indicator=self.error_state_indicator,
+            check=False,
+        )
+
 Handler = Callable[[int, bytes, int], None]
 
 
@@ -303,7 +332,7 @@ class CanTransport:
         """
         if self._closed:
             raise BusError(f"CAN send of 0x{arbitration_id:03X}: the transport is closed")
-        msg = can.Message(
+        msg = Frame(
             arbitration_id=arbitration_id,
             data=data if not is_remote else None,
             is_extended_id=False,

@@ -56,6 +56,7 @@ from rmtc_hil.config.resources import default_eds_path
 from rmtc_hil.core.protocol import cia402 as co
 from rmtc_hil.core.protocol.scaling import AxisScaling
 from rmtc_hil.edge.emulator.plant_bank import PlantBank
+from rmtc_hil.edge.transport import Frame
 from rmtc_hil.errors import ProtocolError
 
 DEFAULT_EDS = default_eds_path()
@@ -194,7 +195,7 @@ class EmulatedCia402Drive(EmulatedNode):
         self.emcy_id = co.cob_id(co.FrameKind.EMCY, node_id)
         #: identifiers this drive consumes besides NMT and SYNC (mutated when PDO COB-IDs change)
         self.rx_ids: set[int] = set()
-        self._tpdo_msg = can.Message(arbitration_id=0, data=bytearray(co.TPDO1_DLC), is_extended_id=False)
+        self._tpdo_msg = Frame(arbitration_id=0, data=bytearray(co.TPDO1_DLC), is_extended_id=False)
         self.emcy_log: list[tuple[int, int]] = []  #: (error code, error register) of every EMCY sent
         self._reset_application()
 
@@ -305,7 +306,7 @@ class EmulatedCia402Drive(EmulatedNode):
         self._tpdo_default = tmap == _DEFAULT_TPDO
         self._rpdo_vars, self._rpdo_len = rvars, rlen
         self._tpdo_vars = tvars
-        self._tpdo_msg = can.Message(arbitration_id=self.tpdo_id, data=bytearray(tlen), is_extended_id=False)
+        self._tpdo_msg = Frame(arbitration_id=self.tpdo_id, data=bytearray(tlen), is_extended_id=False)
         if self.inline_sdo:
             self.rx_ids.add(self.sdo_rx_id)
 

@@ -62,6 +62,7 @@ from rmtc_hil.edge.emulator.cia402_node import EmulatedCia402Drive
 from rmtc_hil.edge.emulator.faults import FaultEvent, FaultInjector
 from rmtc_hil.edge.emulator.odrive_axis import EmulatedOdriveAxis
 from rmtc_hil.edge.emulator.plant_bank import PlantBank
+from rmtc_hil.edge.transport import Frame
 from rmtc_hil.errors import BusError
 
 _MAX_FRAMES_PER_SERVICE = 1024
@@ -183,7 +184,7 @@ class Emulator:
     # ------------------------------------------------------------------------------------------
     def send(self, arbitration_id: int, data: bytes | bytearray) -> None:
         """Send a standard-id frame now (no injection, ``timeout=0``); a CanError is counted, never raised."""
-        self._send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        self._send(Frame(arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
     def _send(self, msg: can.Message) -> None:
         try:

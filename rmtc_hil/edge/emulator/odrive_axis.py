@@ -34,13 +34,12 @@ Behaviour, as the firmware does it:
 
 from __future__ import annotations
 
-import can
-
 from rmtc_hil.config.emulator import OdriveOptions
 from rmtc_hil.core.protocol import odrive as od
 from rmtc_hil.core.protocol.odrive import AxisError05, MotorError05, OdriveFirmware
 from rmtc_hil.core.protocol.scaling import AxisScaling
 from rmtc_hil.edge.emulator.cia402_node import EmulatedNode, Host
+from rmtc_hil.edge.transport import Frame
 from rmtc_hil.errors import ProtocolError
 
 _HOST_COMMANDS = (
@@ -79,7 +78,7 @@ class EmulatedOdriveAxis(EmulatedNode):
         self.encoder_id = od.arbitration_id(node_id, od.CommandId.GET_ENCODER_ESTIMATES)
         requests = tuple(c for c, m in self.spec.messages.items() if m.rtr)
         self.rx_ids: set[int] = {od.arbitration_id(node_id, c) for c in (*_HOST_COMMANDS, *requests)}
-        self._enc_msg = can.Message(arbitration_id=self.encoder_id, data=bytearray(8), is_extended_id=False)
+        self._enc_msg = Frame(arbitration_id=self.encoder_id, data=bytearray(8), is_extended_id=False)
         self.axis_state = od.AxisState.IDLE
         self.control_mode = od.ControlMode.POSITION_CONTROL  # firmware default
         self.input_mode = od.InputMode.PASSTHROUGH
