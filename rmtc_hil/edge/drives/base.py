@@ -119,6 +119,16 @@ class Drive(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class DriveOptions:
+    """The times every drive has, whatever its protocol; a protocol's options extend them (built from
+    the ``drives:`` config by the factory)."""
+
+    cycle_period_s: float = 0.001
+    heartbeat_timeout_s: float = 0.2  #: the master's check of the drive's heartbeat
+    configure_timeout_s: float = 2.0
+
+
 class DriveBase:
     """What every drive shares (the way python-can's ``BusABC`` carries what every bus shares): its
     identity and scaling, the state and its fault latch, the latest encoder sample and its cached
@@ -127,22 +137,14 @@ class DriveBase:
     command frame; it calls :meth:`_register` at the end of its ``__init__`` and
     :meth:`_new_sample` for each encoder frame."""
 
-    def __init__(
-        self,
-        name: str,
-        node_id: int,
-        transport: CanTransport,
-        scaling: AxisScaling,
-        *,
-        heartbeat_timeout_s: float,
-        now_ns: Callable[[], int] | None = None,
-    ) -> None:
+    def __init__(self, name: str, node_id: int, transport: CanTransport, scaling: AxisScaling,
+                 options: DriveOptions, *, now_ns: Callable[[], int] | None = None) -> None:
         self.name = name
         self.node_id = node_id
         self.transport = transport
         self.scaling = scaling
         self.now_ns = now_ns or transport.now_ns
-        self.heartbeat_timeout_ns = heartbeat_timeout_s * 1e9
+        self.heartbeat_timeout_ns = options.heartbeat_timeout_s * 1e9
         self._state = DriveState.UNCONFIGURED
         self._fault_reason: str | None = None
         #: the fault the drive was in at start-up and that ``clear_faults`` cleared (None: there was none)

@@ -46,7 +46,7 @@ from rmtc_hil.config.resources import default_eds_path
 from rmtc_hil.core.protocol import cia402 as co
 from rmtc_hil.core.protocol.cia402 import DEVICE_PROFILE_402, emcy_text
 from rmtc_hil.core.protocol.scaling import AxisScaling
-from rmtc_hil.edge.drives.base import DriveBase, DriveState
+from rmtc_hil.edge.drives.base import DriveBase, DriveOptions, DriveState
 from rmtc_hil.edge.transport import CanTransport
 from rmtc_hil.errors import BusError, DriveError, DriveFault, ProtocolError, TimeoutError_
 
@@ -54,15 +54,12 @@ DEFAULT_EDS = default_eds_path()
 _ENABLE_STEP_S = 0.005  #: enable/clear_fault: one SYNC + wait for the TPDO at most this long
 
 @dataclass(frozen=True)
-class Cia402Options:
+class Cia402Options(DriveOptions):
     """Times and limits of one CiA 402 drive (built from the ``drives:`` config by the factory)."""
 
-    cycle_period_s: float = 0.001
     heartbeat_period_s: float = 0.05  #: drive producer heartbeat (0x1017)
-    heartbeat_timeout_s: float = 0.2  #: the master's check of the drive's heartbeat
     master_heartbeat_timeout_s: float = 0.2  #: drive-side consumer time (0x1016)
     sdo_timeout_s: float = 0.5
-    configure_timeout_s: float = 2.0
     software_limits_m: tuple[float, float] | None = None
     eds_path: Path = DEFAULT_EDS
 
@@ -173,20 +170,11 @@ class Cia402Master:
 class Cia402Drive(DriveBase):
     """One CiA 402 node in CST (see the module docstring). Implements ``base.Drive``."""
 
-    def __init__(
-        self,
-        name: str,
-        node_id: int,
-        transport: CanTransport,
-        scaling: AxisScaling,
-        master: Cia402Master,
-        options: Cia402Options | None = None,
-        *,
-        now_ns: Callable[[], int] | None = None,
-    ) -> None:
+    def __init__(self, name: str, node_id: int, transport: CanTransport, scaling: AxisScaling,
+                 master: Cia402Master, options: Cia402Options | None = None, *,
+                 now_ns: Callable[[], int] | None = None) -> None:
         self.options = options or Cia402Options()
-        super().__init__(name, co.check_node_id(node_id), transport, scaling,
-                         heartbeat_timeout_s=self.options.heartbeat_timeout_s, now_ns=now_ns)
+        super().__init__(name, co.check_node_id(node_id), transport, scaling, self.options, now_ns=now_ns)
         self.master = master
         self.tpdo1_cob = co.cob_id(co.FrameKind.TPDO1, node_id)
         self.rpdo1_cob = co.cob_id(co.FrameKind.RPDO1, node_id)

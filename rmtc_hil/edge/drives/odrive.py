@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from rmtc_hil.core.protocol import odrive as od
 from rmtc_hil.core.protocol.odrive import OdriveFirmware, odrive_error_text
 from rmtc_hil.core.protocol.scaling import AxisScaling
-from rmtc_hil.edge.drives.base import DriveBase, DriveState
+from rmtc_hil.edge.drives.base import DriveBase, DriveOptions, DriveState
 from rmtc_hil.edge.transport import CanTransport
 from rmtc_hil.errors import DriveError, DriveFault, TimeoutError_
 
@@ -46,12 +46,9 @@ _STEP_S = 0.005  #: enable/clear_fault: feed the watchdog and re-check this ofte
 
 
 @dataclass(frozen=True)
-class ODriveOptions:
+class ODriveOptions(DriveOptions):
     """Times and the firmware of one ODrive axis (built from the ``drives:`` config by the factory)."""
 
-    heartbeat_timeout_s: float = 0.2
-    configure_timeout_s: float = 2.0
-    cycle_period_s: float = 0.001
     firmware: OdriveFirmware = OdriveFirmware.V0_6
 
 
@@ -67,19 +64,10 @@ def _healthy(hb: od.AnyHeartbeat) -> bool:
 class ODriveDrive(DriveBase):
     """One ODrive axis (see the module docstring)."""
 
-    def __init__(
-        self,
-        name: str,
-        node_id: int,
-        transport: CanTransport,
-        scaling: AxisScaling,
-        options: ODriveOptions | None = None,
-        *,
-        now_ns: Callable[[], int] | None = None,
-    ) -> None:
+    def __init__(self, name: str, node_id: int, transport: CanTransport, scaling: AxisScaling,
+                 options: ODriveOptions | None = None, *, now_ns: Callable[[], int] | None = None) -> None:
         self.options = options or ODriveOptions()
-        super().__init__(name, od.check_node_id(node_id), transport, scaling,
-                         heartbeat_timeout_s=self.options.heartbeat_timeout_s, now_ns=now_ns)
+        super().__init__(name, od.check_node_id(node_id), transport, scaling, self.options, now_ns=now_ns)
         self.firmware = od.firmware_spec(self.options.firmware).firmware
         fw = self.firmware
         aid = od.arbitration_id
