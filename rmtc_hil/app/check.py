@@ -332,6 +332,29 @@ class _Checker:
     def run(self) -> None:
         raise NotImplementedError
 
+    def _start_up(self, ax: _Axis) -> bool:
+        """The daemon's start-up of ``ax`` (its drive's configure()): True when it passed (the axis is
+        configured; the caller records the PASS), False when a SKIP (the axis is blocked) or a FAIL (it
+        is blocked now) is recorded."""
+        self.checkpoint()
+        if ax.blocked is not None:
+            self.skip(CheckId.CONFIGURE, ax, f"skipped: {ax.blocked}")
+            return False
+        ax.touched = True
+        try:
+            ax.drive.configure()
+        except (DriveError, ProtocolError) as exc:
+            self.add(CheckId.CONFIGURE, Status.FAIL, ax, f"the daemon's start-up failed: {exc}")
+            ax.blocked = "configure failed"
+            return False
+        finally:
+            self._after_configure(ax)
+        ax.configured = True
+        return True
+
+    def _after_configure(self, ax: _Axis) -> None:
+        """Hook: what a protocol restores once configure() returned or failed (CiA 402: its node)."""
+
     def now_ns(self) -> int:
         return self.transport.now_ns()
 
@@ -914,21 +937,12 @@ class _Cia402Checker(_Checker):
         return {n for n in network.scanner.nodes if n != self.master.node_id}
 
     # --- phase 2: the daemon's start-up ----------------------------------------------------------------
+    def _after_configure(self, ax: _Axis) -> None:
+        self._reattach(ax)
+
     def _configure(self, ax: _Axis) -> None:
-        self.checkpoint()
-        if ax.blocked is not None:
-            self.skip(CheckId.CONFIGURE, ax, f"skipped: {ax.blocked}")
+        if not self._start_up(ax):
             return
-        ax.touched = True
-        try:
-            self.drive(ax).configure()
-        except (DriveError, ProtocolError) as exc:
-            self.add(CheckId.CONFIGURE, Status.FAIL, ax, f"the daemon's start-up failed: {exc}")
-            ax.blocked = "configure failed"
-            return
-        finally:
-            self._reattach(ax)
-        ax.configured = True
         d = self.cfg.drives
         self.add(CheckId.CONFIGURE, Status.PASS, ax, (
             f"NMT OPERATIONAL; 0x6060 = 10 (CST) shown in 0x6061, 0x6072 = {ax.scaling.max_torque_permille} ‰, "
@@ -1155,17 +1169,8 @@ class _OdriveChecker(_Checker):
         return None, f"no Get_Encoder_Estimates within {self.wait_ns * 5 / 1e6:.0f} ms of a request"
 
     def _configure(self, ax: _Axis) -> None:
-        self.checkpoint()
-        if ax.blocked is not None:
-            self.skip(CheckId.CONFIGURE, ax, f"skipped: {ax.blocked}")
+        if not self._start_up(ax):
             return
-        try:
-            self.drive(ax).configure()
-        except (DriveError, ProtocolError) as exc:
-            self.add(CheckId.CONFIGURE, Status.FAIL, ax, f"the daemon's start-up failed: {exc}")
-            ax.blocked = "configure failed"
-            return
-        ax.configured = True
         self.add(CheckId.CONFIGURE, Status.PASS, ax, "TORQUE_CONTROL / PASSTHROUGH set, a clean heartbeat followed")
 
     def _watchdog(self, ax: _Axis) -> None:
