@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -719,6 +719,24 @@ def _reference(traj: MinimumTimeTrajectory, period_s: float, n: int) -> tuple[Fl
     return t, yd, vd, ad
 
 
+class _Start(NamedTuple):
+    """What a run of either scenario starts from: its settings, period T [s], sample count N, seed
+    count, trajectory and the trajectory's reference (t, y_d, v_d, a_d at t = kT, k = 0..N)."""
+
+    settings: SimSettings
+    period_s: float
+    n_samples: int
+    n_seeds: int
+    trajectory: MinimumTimeTrajectory
+    reference: tuple[FloatArray, ...]
+
+
+def _start(sc: Scenario, seeds: Sequence[int]) -> _Start:
+    st = sc.settings
+    traj = sc.trajectory()
+    return _Start(st, st.period_s, st.n_samples, len(seeds), traj, _reference(traj, st.period_s, st.n_samples))
+
+
 def _modes(sc: Scenario, substeps: int, engine: str) -> dict[str, Any]:
     st = sc.settings
     if isinstance(sc, SingleStageScenario):
@@ -769,12 +787,7 @@ def _is_linear(p: StageParams) -> bool:
 
 def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool,
                 progress: Progress | None = None) -> list[SimResult]:
-    st = sc.settings
-    T = st.period_s
-    N = st.n_samples
-    n = len(seeds)
-    traj = sc.trajectory()
-    t, yd, vd, ad = _reference(traj, T, N)
+    st, T, N, n, traj, (t, yd, vd, ad) = _start(sc, seeds)
     sub = st.substeps_for([sc.disturbance])
     (noise,) = _noise(seeds, 1, N, sc.sensor)
     res = sc.sensor.resolution_m
@@ -834,12 +847,7 @@ def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool,
 
 def _run_dual(sc: DualStageScenario, seeds: Sequence[int], batch: bool,
               progress: Progress | None = None) -> list[SimResult]:
-    st = sc.settings
-    T = st.period_s
-    N = st.n_samples
-    n = len(seeds)
-    traj = sc.trajectory()
-    t, yd, vd, ad = _reference(traj, T, N)
+    st, T, N, n, traj, (t, yd, vd, ad) = _start(sc, seeds)
     sub = st.substeps_for([sc.disturbance, sc.fine_disturbance])
     noise1, noise2 = _noise(seeds, 2, N, sc.sensor)
     res = sc.sensor.resolution_m
