@@ -33,6 +33,7 @@ from pathlib import Path
 
 from rmtc_hil.config.loader import check_named_nodes, field_, load
 from rmtc_hil.config.scaling import default_scaling_path, load_scaling
+from rmtc_hil.core.params import check
 from rmtc_hil.core.plant import StageParams
 from rmtc_hil.core.protocol.odrive import OdriveFirmware, firmware_spec
 from rmtc_hil.core.protocol.scaling import AxisScaling, DriveFamily, ScalingTable
@@ -146,10 +147,9 @@ class StageConfig:
         check_stage_name(self.name)
         if self.travel_limits_m is not None:
             lo, hi = self.travel_limits_m
-            if not lo < hi:
-                raise ValueError(f"travel_limits_m: expected [low, high] with low < high, got [{lo}, {hi}]")
-            if not lo <= self.initial_position_m <= hi:
-                raise ValueError(f"initial_position_m: {self.initial_position_m} outside travel_limits_m")
+            check(lo < hi, "travel_limits_m", f"expected [low, high] with low < high, got [{lo}, {hi}]")
+            check(lo <= self.initial_position_m <= hi, "initial_position_m",
+                  f"{self.initial_position_m} outside travel_limits_m")
 
 
 _NAME = __import__("re").compile(r"[A-Za-z0-9_-]{1,32}")

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from rmtc_hil.core.params import finite
+from rmtc_hil.core.params import check, finite
 
 FloatArray = NDArray[np.float64]
 
@@ -200,10 +200,8 @@ class MassDamperPlant:
     def __post_init__(self) -> None:
         if self.limits_m is not None:
             lo, hi = self.limits_m
-            if not lo < hi:
-                raise ValueError(f"limits_m: expected (low, high) with low < high, got {self.limits_m}")
-            if not lo <= self.position_m <= hi:
-                raise ValueError(f"position_m: {self.position_m} outside limits {self.limits_m}")
+            check(lo < hi, "limits_m", f"expected (low, high) with low < high, got {self.limits_m}")
+            check(lo <= self.position_m <= hi, "position_m", f"{self.position_m} outside limits {self.limits_m}")
 
     def step(self, u_v: float, dt_s: float, disturbance_v: float = 0.0) -> None:
         """Advance by ``dt_s`` with ``u_v`` and ``disturbance_v`` held constant."""
