@@ -232,6 +232,13 @@ def examples_epilog(name: str) -> str | None:
     return "examples:\n" + "\n".join(f"  {line}" for line in lines)
 
 
+def _add_bus_config(p: argparse.ArgumentParser, what: str) -> None:
+    """The CONFIG a command runs on the bus (a file or a packaged name; ``what`` says which config), then
+    the bus options over its drives' (:func:`_add_bus`)."""
+    p.add_argument("config", type=config_arg, metavar="CONFIG", help=what)
+    _add_bus(p)
+
+
 def _add_verbosity(p: argparse.ArgumentParser, *, after_command: bool) -> None:
     """``-v``/``-q`` (counted); after the command they count into ``verbose_after``/``quiet_after``
     (absent unless given), which :func:`verbosity_of` adds to the top-level counts."""
@@ -311,18 +318,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(module="reproduce")
 
     p = sub.add_parser("emulate", help="plant emulator on the CAN bus")
-    p.add_argument("config", type=config_arg, metavar="CONFIG",
-                   help="emulator config: a YAML file or a packaged name (e.g. emulator-cia402)")
-    _add_bus(p)
+    _add_bus_config(p, "emulator config: a YAML file or a packaged name (e.g. emulator-cia402)")
     p.add_argument("--duration", type=seconds_arg, default=None,
                    help="stop after S seconds (default: run until SIGINT/SIGTERM)")
     _add_rerun(p)
     p.set_defaults(module="emulate")
 
     p = sub.add_parser("run", help="the control daemon on the configured bus")
-    p.add_argument("config", type=config_arg, metavar="CONFIG",
-                   help="daemon config: a YAML file or a packaged name (e.g. vcan-daemon-cia402)")
-    _add_bus(p)
+    _add_bus_config(p, "daemon config: a YAML file or a packaged name (e.g. vcan-daemon-cia402)")
     p.add_argument("--socket", type=socket_path, default=None, metavar="PATH",
                    help="control socket path (default: the config's ctl.socket_path, else "
                         "$XDG_RUNTIME_DIR/rmtc-hil.sock or /tmp/rmtc-hil-<uid>.sock)")
@@ -334,9 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(module="run")
 
     p = sub.add_parser("check", help="preflight against the drives before the first run: one PASS/FAIL line per check")
-    p.add_argument("config", type=config_arg, metavar="CONFIG",
-                   help="the daemon config `run` takes (a file or a packaged name)")
-    _add_bus(p)
+    _add_bus_config(p, "the daemon config `run` takes (a file or a packaged name)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--pulse", action="store_true",
                    help="direction and scale: a small bounded torque pulse per stage (drive disabled afterwards)")
