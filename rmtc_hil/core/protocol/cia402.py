@@ -120,6 +120,11 @@ class DataType(IntEnum):
     REAL32 = 0x08
     VISIBLE_STRING = 0x09
 
+    @property
+    def bits(self) -> int:
+        """The bits of a value of this type (KeyError for VISIBLE_STRING, which has no fixed length)."""
+        return _BITS[self]
+
 
 _BITS: dict[DataType, int] = {
     DataType.BOOLEAN: 1,
@@ -194,7 +199,7 @@ class ObjectEntry:
 
     @property
     def bit_length(self) -> int:
-        return _BITS[self.data_type]
+        return self.data_type.bits
 
     @property
     def mapping_value(self) -> int:
@@ -803,8 +808,7 @@ def encode_rpdo1(controlword: int, torque_permille: int, max_permille: int = I16
 
 def decode_rpdo1(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     """(controlword, target torque ‰) of an RPDO1 frame (the emulator's side)."""
-    if len(data) != RPDO1_DLC:
-        raise FrameLengthError(f"RPDO1: got {len(data)} data bytes, expected {RPDO1_DLC}")
+    _need_len(data, RPDO1_DLC, "RPDO1")
     cw, torque = _RPDO1.unpack(data)
     return cw, torque
 
@@ -829,8 +833,7 @@ def encode_tpdo1(statusword: int, position_counts: int) -> bytes:
 
 def decode_tpdo1(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     """(statusword, position actual counts) of a TPDO1 frame (the daemon's cyclic read)."""
-    if len(data) != TPDO1_DLC:
-        raise FrameLengthError(f"TPDO1: got {len(data)} data bytes, expected {TPDO1_DLC}")
+    _need_len(data, TPDO1_DLC, "TPDO1")
     sw, pos = _TPDO1.unpack(data)
     return sw, pos
 
