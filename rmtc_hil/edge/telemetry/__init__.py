@@ -21,22 +21,7 @@ from rmtc_hil.edge.telemetry.signals import SIGNALS, CycleRecord, Signal, View, 
 from rmtc_hil.edge.telemetry.sink import CycleRing, Event, MemorySink, NullSink, TelemetrySink
 
 # Rerun is imported on first use only (0.3 s here, much more in the vcan VM): the daemon's cycle and
-# the null/memory sinks do not need it.
-_RERUN_NAMES = frozenset({
-    "CYCLE_TIMELINE",
-    "EVENTS_DROPPED_PATH",
-    "MONOTONIC_TIMELINE",
-    "RerunSink",
-    "RrdContents",
-    "default_blueprint",
-    "install_close_on_signal",
-    "log_simulation",
-    "logged_paths",
-    "open_sink",
-    "read_rrd",
-    "viewer_url",
-})
-
+# the null/memory sinks do not need it. The names of __all__ not imported above are rerun_sink's.
 if TYPE_CHECKING:
     from rmtc_hil.edge.telemetry.rerun_sink import (
         CYCLE_TIMELINE,
@@ -55,7 +40,7 @@ if TYPE_CHECKING:
 
 
 def __getattr__(name: str) -> Any:
-    if name in _RERUN_NAMES:
+    if name in __all__:  # listed, yet not imported above: a name of rerun_sink
         return getattr(importlib.import_module("rmtc_hil.edge.telemetry.rerun_sink"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 

@@ -37,15 +37,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from rmtc_hil.edge.telemetry import signals as signal_table
-from rmtc_hil.edge.telemetry.channels import (
-    DROPPED_PATH,
-    EVENTS_BUS,
-    EVENTS_FAULTS,
-    META_PATH,
-    Channels,
-    EventLevel,
-    SinkKind,
-)
+from rmtc_hil.edge.telemetry.channels import DROPPED_PATH, META_PATH, Channels, EventLevel, SinkKind
 from rmtc_hil.edge.telemetry.layout import LAYOUT_PATH, EntityLayout, parse_layout_json, rerun_layout
 from rmtc_hil.edge.telemetry.sink import (
     DEFAULT_CAPACITY,
@@ -844,9 +836,7 @@ def read_rrd(path: str | os.PathLike[str]) -> RrdContents:
 
 __all__ = [
     "CYCLE_TIMELINE",
-    "EVENTS_BUS",
     "EVENTS_DROPPED_PATH",
-    "EVENTS_FAULTS",
     "MONOTONIC_TIMELINE",
     "RerunSink",
     "RrdContents",
