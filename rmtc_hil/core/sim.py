@@ -383,31 +383,12 @@ class BatchStage:
         return y, v
 
 
-class _ScalarStage:
-    """Adapter: MassDamperPlant with the batch interface (floats)."""
-
-    def __init__(self, params: StageParams, *, position_m: float = 0.0,
-                 limits_m: tuple[float, float] | None = None) -> None:
-        self.plant = MassDamperPlant(params, position_m=position_m, limits_m=limits_m)
-
-    @property
-    def position_m(self) -> float:
-        return self.plant.position_m
-
-    @property
-    def velocity_mps(self) -> float:
-        return self.plant.velocity_mps
-
-    @property
-    def at_limit(self) -> bool:
-        return self.plant.at_limit
-
-    def step(self, u_v: float, dt_s: float, disturbance_v: float = 0.0) -> None:
-        self.plant.step(u_v, dt_s, disturbance_v)
+class _ScalarStage(MassDamperPlant):
+    """MassDamperPlant with the rest of the batch interface (floats): :meth:`add_state`."""
 
     def add_state(self, dx: float, dv: float) -> None:
-        self.plant.position_m += dx
-        self.plant.velocity_mps += dv
+        self.position_m += dx
+        self.velocity_mps += dv
 
 
 class _EncoderTap:
