@@ -322,15 +322,15 @@ def _where_scalar(c: bool, x: Any, y: Any) -> Any:
     return x if c else y
 
 
+@dataclass(frozen=True, slots=True)
 class _Ops:
-    __slots__ = ("abs", "clip", "log1p", "sign", "where")
+    """The element-wise operations a law uses, for floats (:data:`SCALAR_OPS`) or arrays (:data:`ARRAY_OPS`)."""
 
-    def __init__(self, clip: Any, sign: Any, abs_: Any, log1p: Any, where: Any) -> None:
-        self.clip = clip
-        self.sign = sign
-        self.abs = abs_
-        self.log1p = log1p
-        self.where = where
+    clip: Any
+    sign: Any
+    abs: Any
+    log1p: Any
+    where: Any
 
 
 SCALAR_OPS = _Ops(_clip_scalar, _sign_scalar, abs, math.log1p, _where_scalar)
