@@ -26,6 +26,20 @@ I16_MAX = 0x7FFF
 
 
 
+def _i32(c: float, what: str, x: float, unit: str, drive_unit: str) -> int:
+    """``c`` (``x`` in ``unit`` converted to ``drive_unit``) rounded; ValueRangeError unless it fits an i32."""
+    if not I32_MIN <= c <= I32_MAX:  # false for NaN
+        raise ValueRangeError(f"{what} {x!r} {unit} is {c!r} {drive_unit}, not an i32")
+    return round(c)
+
+
+def _finite(x: float, what: str, unit: str) -> float:
+    """``x``; ValueRangeError '<what> <x> <unit> is not finite' for a NaN or an infinity."""
+    if not math.isfinite(x):
+        raise ValueRangeError(f"{what} {x!r} {unit} is not finite")
+    return x
+
+
 class DriveFamily(Enum):
     CIA402 = "cia402"
     ODRIVE = "odrive"
@@ -85,35 +99,25 @@ class AxisScaling:
         return counts / self.counts_per_m
 
     def counts_from_position_m(self, position_m: float) -> int:
-        c = position_m * self.counts_per_m
-        if not I32_MIN <= c <= I32_MAX:  # false for NaN
-            raise ValueRangeError(f"position {position_m!r} m is {c!r} counts, not an i32")
-        return round(c)
+        return _i32(position_m * self.counts_per_m, "position", position_m, "m", "counts")
 
     def velocity_m_s_from_counts_s(self, counts_s: int) -> float:
         return counts_s / self.counts_per_m
 
     def counts_s_from_velocity_m_s(self, velocity_m_s: float) -> int:
-        c = velocity_m_s * self.counts_per_m
-        if not I32_MIN <= c <= I32_MAX:
-            raise ValueRangeError(f"velocity {velocity_m_s!r} m/s is {c!r} counts/s, not an i32")
-        return round(c)
+        return _i32(velocity_m_s * self.counts_per_m, "velocity", velocity_m_s, "m/s", "counts/s")
 
     def position_m_from_turns(self, turns: float) -> float:
         return turns / self.turns_per_m
 
     def turns_from_position_m(self, position_m: float) -> float:
-        if not math.isfinite(position_m):
-            raise ValueRangeError(f"position {position_m!r} m is not finite")
-        return position_m * self.turns_per_m
+        return _finite(position_m, "position", "m") * self.turns_per_m
 
     def velocity_m_s_from_turns_s(self, turns_s: float) -> float:
         return turns_s / self.turns_per_m
 
     def turns_s_from_velocity_m_s(self, velocity_m_s: float) -> float:
-        if not math.isfinite(velocity_m_s):
-            raise ValueRangeError(f"velocity {velocity_m_s!r} m/s is not finite")
-        return velocity_m_s * self.turns_per_m
+        return _finite(velocity_m_s, "velocity", "m/s") * self.turns_per_m
 
     # --- torque --------------------------------------------------------------------------------
     def torque_nm_from_u_v(self, u_v: float) -> float:
