@@ -182,18 +182,12 @@ class MinimumTimeTrajectory:
         out: FloatArray = self.sign * u
         return out
 
+    #: the JSON keys of ``rmtc-hil trajectory --json``, in their order: attributes of the same names
+    JSON_KEYS = ("t_s", "t_f", "v_s", "distance", "start", "a", "b", "coulomb")
+
     def to_dict(self) -> dict[str, float]:
-        """The JSON keys of ``rmtc-hil trajectory --json``."""
-        return {
-            "t_s": self.t_s,
-            "t_f": self.t_f,
-            "v_s": self.v_s,
-            "distance": self.distance,
-            "start": self.start,
-            "a": self.a,
-            "b": self.b,
-            "coulomb": self.coulomb,
-        }
+        """The object of ``rmtc-hil trajectory --json``: :attr:`JSON_KEYS` and their values."""
+        return {k: getattr(self, k) for k in self.JSON_KEYS}
 
 
 def _check(name: str, value: float) -> float:
