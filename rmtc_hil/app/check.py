@@ -61,7 +61,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -278,18 +278,14 @@ class _Axis:
     configured: bool = False
     touched: bool = False  #: configure() ran (perhaps half-way): the drive has the daemon's settings
     node: canopen.RemoteNode | None = None
+    #: the axis's name and node id (its config's), and how a result names it: ``coarse (node 3)``
+    name: str = field(init=False)
+    node_id: int = field(init=False)
+    subject: str = field(init=False)
 
-    @property
-    def name(self) -> str:
-        return self.cfg.name
-
-    @property
-    def node_id(self) -> int:
-        return self.cfg.node_id
-
-    @property
-    def subject(self) -> str:
-        return f"{self.name} (node {self.node_id})"
+    def __post_init__(self) -> None:
+        self.name, self.node_id = self.cfg.name, self.cfg.node_id
+        self.subject = f"{self.name} (node {self.node_id})"
 
 
 class _Checker:
