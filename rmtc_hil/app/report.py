@@ -606,6 +606,13 @@ def figures(rep: Report) -> dict[str, Figure]:
     return out
 
 
+#: how the report names a law: in the case tables (_KIND_LABELS) and in the tracking experiment (_TRACK_LABELS)
+_KIND_LABELS = {
+    K.PTOS: "ptos (printed set)",
+    K.PTOS_CONTINUOUS: "ptos-continuous",
+    K.RMTC: "rmtc (paper's law)",
+    K.RMTC_FF: "rmtc-ff (our extension)",
+}
 _TRACK_LABELS = {
     K.PD: "pd (no compensation)",
     K.PD_PO: "pd-po: PO (19)",
@@ -682,13 +689,6 @@ _BAND_UM = f"{SimSettings().settle_band_m * 1e6:g}"  #: the settle band of every
 _STATS_HEADER = ["law", f"settle ±{_BAND_UM} µm [s] mean [min, max]", "settle / t_f",
                  f"settle ±{SETTLE_WIDE_M * 1e6:g} µm [s]",
                  "overshoot [µm]", "RMS tracking [µm]", "final error [µm]", "max \\|u\\| [V]"]
-
-_KIND_LABELS = {
-    K.PTOS: "ptos (printed set)",
-    K.PTOS_CONTINUOUS: "ptos-continuous",
-    K.RMTC: "rmtc (paper's law)",
-    K.RMTC_FF: "rmtc-ff (our extension)",
-}
 
 
 def _q1(g: ControllerGains) -> str:
