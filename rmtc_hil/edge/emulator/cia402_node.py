@@ -77,7 +77,7 @@ _LIVE_ATTRS: dict[int, str] = {
     _Obj.STATUSWORD: "statusword",
     _Obj.POSITION_ACTUAL: "position_counts",
     _Obj.VELOCITY_ACTUAL: "velocity_counts_s",
-    _Obj.MODES_OF_OPERATION_DISPLAY: "mode_display",
+    _Obj.MODES_OF_OPERATION_DISPLAY: "mode",  # a mode is displayed as soon as it is accepted
     _Obj.TORQUE_ACTUAL: "torque_actual_permille",
     _Obj.ERROR_REGISTER: "error_register",
     _Obj.CONTROLWORD: "controlword",
@@ -207,12 +207,9 @@ class EmulatedCia402Drive(EmulatedNode):
         self.state = co.Cia402State.SWITCH_ON_DISABLED  # transitions 0 and 1 happen at power-up
         self.controlword = 0
         self.target_permille = 0
-        self.torque_actual_permille = 0
         self.mode = 0
-        self.mode_display = 0
         self.error_register = 0
-        self.last_error_code = 0
-        self.internal_limit = False
+        self._torque_off()
         self._reset_communication()
 
     def _reset_communication(self) -> None:
@@ -405,7 +402,6 @@ class EmulatedCia402Drive(EmulatedNode):
         if not ok:
             raise SdoAbortedError(co.SDO_ABORT_VALUE_RANGE)
         self.mode = mode
-        self.mode_display = mode
 
     # ------------------------------------------------------------------------------------------
     # frames
@@ -501,7 +497,6 @@ class EmulatedCia402Drive(EmulatedNode):
             return
         if transition == co.TRANSITION_FAULT_RESET:
             self.error_register = 0
-            self.last_error_code = 0
             self._emcy(co.EMCY_ERROR_RESET, 0)
         if new_state is not co.Cia402State.OPERATION_ENABLED:
             self.target_permille = 0
@@ -511,12 +506,11 @@ class EmulatedCia402Drive(EmulatedNode):
         """Fault the drive (transitions 13 + 14): EMCY, error register, statusword fault, torque off."""
         with self._lock:
             self.error_register = (error_register | co.ERR_REG_GENERIC) & 0xFF
-            self.last_error_code = error_code & 0xFFFF
             self.state = co.Cia402State.FAULT
             self.target_permille = 0
             self.torque_actual_permille = 0
             self.host.count("faults")
-            self._emcy(self.last_error_code, self.error_register)
+            self._emcy(error_code & 0xFFFF, self.error_register)
 
     def _emcy(self, code: int, register: int) -> None:
         self.emcy_log.append((code, register))
@@ -531,12 +525,16 @@ class EmulatedCia402Drive(EmulatedNode):
         return (self.state is co.Cia402State.OPERATION_ENABLED and self.mode in _MOTION_MODES
                 and self.nmt is co.NmtState.OPERATIONAL)
 
+    def _torque_off(self) -> None:
+        """What the drive reports while it applies no torque: 0x6077 torque actual 0, no internal limit."""
+        self.torque_actual_permille = 0
+        self.internal_limit = False
+
     def applied_u_v(self, torque_limit_nm: float | None) -> float:
         """The set-point the drive takes now (volts of u); records 0x6077 torque actual."""
         with self._lock:
             if not self.torque_enabled:
-                self.torque_actual_permille = 0
-                self.internal_limit = False
+                self._torque_off()
                 return 0.0
             p = self.target_permille
             m = self.max_permille
