@@ -13,6 +13,7 @@ from rmtc_hil.edge.telemetry import (
     EventLevel,
     MemorySink,
     NullSink,
+    RecordingTarget,
     SinkKind,
     TelemetrySink,
     default_blueprint,
@@ -212,7 +213,7 @@ def test_viewer_url_refuses_non_loopback(addr: str) -> None:
 
 def test_open_sink_refuses_non_loopback_before_opening_anything(tmp_path: object) -> None:
     with pytest.raises(TelemetryError, match="loopback"):
-        open_sink(SinkKind.RERUN, standard_channels(True), connect_addr="192.168.0.10:9876")
+        open_sink(SinkKind.RERUN, standard_channels(True), RecordingTarget(connect_addr="192.168.0.10:9876"))
     with pytest.raises(TelemetryError, match="at least one"):
         open_sink(SinkKind.RERUN, standard_channels(True))
 

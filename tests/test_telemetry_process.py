@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rmtc_hil.edge.telemetry import EventLevel, read_rrd, standard_channels
+from rmtc_hil.edge.telemetry import EventLevel, RecordingTarget, read_rrd, standard_channels
 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
@@ -20,7 +20,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 def test_every_cycle_recorded_with_events_and_metadata(tmp_path: Path) -> None:
     ch = standard_channels(True)
     out = tmp_path / "p.rrd"
-    sink = ProcessRerunSink(ch, rrd_path=out)
+    sink = ProcessRerunSink(ch, RecordingTarget(rrd_path=out))
     sink.set_metadata({"source": "test", "controller": "rmtc-ff"})
     row = np.zeros(len(ch))
     i = ch.index("endpoint/position_m")
@@ -42,7 +42,7 @@ def test_every_cycle_recorded_with_events_and_metadata(tmp_path: Path) -> None:
 
 def test_full_ring_drops_without_blocking(tmp_path: Path) -> None:
     ch = standard_channels(False)
-    sink = ProcessRerunSink(ch, rrd_path=tmp_path / "d.rrd", capacity=16)
+    sink = ProcessRerunSink(ch, RecordingTarget(rrd_path=tmp_path / "d.rrd"), capacity=16)
     row = np.zeros(len(ch))
     for k in range(5000):  # far faster than the child's 50 ms poll
         sink.log_cycle(k, k, row)
@@ -57,10 +57,10 @@ def test_sigkill_of_the_parent_leaves_a_valid_recording(tmp_path: Path) -> None:
     out = tmp_path / "k.rrd"
     script = textwrap.dedent(f"""
         import os, signal, time, numpy as np
-        from rmtc_hil.edge.telemetry import standard_channels
+        from rmtc_hil.edge.telemetry import RecordingTarget, standard_channels
         from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
         ch = standard_channels(True)
-        sink = ProcessRerunSink(ch, rrd_path={str(out)!r})
+        sink = ProcessRerunSink(ch, RecordingTarget(rrd_path={str(out)!r}))
         row = np.zeros(len(ch))
         for k in range(2000):
             sink.log_cycle(k, k * 1_000_000, row)
@@ -92,7 +92,7 @@ def test_sigkill_of_the_parent_leaves_a_valid_recording(tmp_path: Path) -> None:
 
 _RT_PARENT = """
 import os, sys
-from rmtc_hil.edge.telemetry import standard_channels
+from rmtc_hil.edge.telemetry import RecordingTarget, standard_channels
 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
 cpu = max(os.sched_getaffinity(0))
 os.sched_setaffinity(0, {cpu})
@@ -101,7 +101,7 @@ try:
     fifo = 1
 except OSError:
     fifo = 0
-sink = ProcessRerunSink(standard_channels(True), rrd_path=sys.argv[1])
+sink = ProcessRerunSink(standard_channels(True), RecordingTarget(rrd_path=sys.argv[1]))
 pid = sink._proc.pid
 policy = os.sched_getscheduler(pid)
 affinity = sorted(os.sched_getaffinity(pid))

@@ -20,6 +20,7 @@ from rmtc_hil.edge.telemetry import (
     EVENTS_BUS,
     EVENTS_FAULTS,
     EventLevel,
+    RecordingTarget,
     RerunSink,
     SinkKind,
     drive_event_path,
@@ -53,7 +54,7 @@ def test_record_3000_cycles_and_read_back_every_sample(tmp_path: Path) -> None:
     ch = standard_channels(dual=True)
     rrd = tmp_path / "run.rrd"
     n = 3000
-    sink = open_sink(SinkKind.RERUN, ch, rrd_path=rrd, drain_period_s=0.01)
+    sink = open_sink(SinkKind.RERUN, ch, RecordingTarget(rrd_path=rrd), drain_period_s=0.01)
     assert isinstance(sink, RerunSink)
     sink.set_metadata({"controller": "rmtc", "config": {"file": "configs/demo.yaml", "period_s": 0.001},
                        "versions": {"rmtc_hil": "0.1.0"}})
@@ -109,7 +110,7 @@ def test_record_3000_cycles_and_read_back_every_sample(tmp_path: Path) -> None:
 def test_full_buffer_drops_and_counts_without_blocking(tmp_path: Path) -> None:
     ch = standard_channels(dual=True)
     rrd = tmp_path / "drops.rrd"
-    sink = RerunSink(ch, rrd_path=rrd, capacity=64, event_capacity=4, start_paused=True)
+    sink = RerunSink(ch, RecordingTarget(rrd_path=rrd), capacity=64, event_capacity=4, start_paused=True)
     v = np.zeros(len(ch))
     done = threading.Event()
 
@@ -141,7 +142,7 @@ def test_full_buffer_drops_and_counts_without_blocking(tmp_path: Path) -> None:
 def test_resume_after_pause_sends_everything(tmp_path: Path) -> None:
     ch = standard_channels(dual=False)
     rrd = tmp_path / "resume.rrd"
-    sink = RerunSink(ch, rrd_path=rrd, capacity=512, drain_period_s=0.01, start_paused=True)
+    sink = RerunSink(ch, RecordingTarget(rrd_path=rrd), capacity=512, drain_period_s=0.01, start_paused=True)
     v = np.zeros(len(ch))
     for k in range(300):
         sink.log_cycle(k, k * 1_000_000, v)
@@ -177,11 +178,11 @@ _HELPER = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from rmtc_hil.edge.telemetry import RerunSink, install_close_on_signal, standard_channels
+    from rmtc_hil.edge.telemetry import RecordingTarget, RerunSink, install_close_on_signal, standard_channels
 
     rrd, last_file, mode = sys.argv[1], sys.argv[2], sys.argv[3]
     ch = standard_channels(dual=True)
-    sink = RerunSink(ch, rrd_path=rrd)
+    sink = RerunSink(ch, RecordingTarget(rrd_path=rrd))
     if mode == "signal":
         install_close_on_signal(sink)
     v = np.zeros(len(ch))

@@ -30,6 +30,7 @@ from rmtc_hil.edge.telemetry import (
     EVENTS_FAULTS,
     EventLevel,
     NullSink,
+    RecordingTarget,
     RerunSink,
     TelemetrySink,
     standard_channels,
@@ -139,7 +140,7 @@ def main() -> int:
     null = run_loop(NullSink(ch), args.seconds)
     with tempfile.TemporaryDirectory() as td:
         rrd = args.keep_rrd or Path(td) / "bench.rrd"
-        rerun = run_loop(RerunSink(ch, rrd_path=rrd, drain_period_s=args.drain_period_s), args.seconds)
+        rerun = run_loop(RerunSink(ch, RecordingTarget(rrd_path=rrd), drain_period_s=args.drain_period_s), args.seconds)
         rerun["rrd_bytes"] = rrd.stat().st_size
     info["null"] = null
     info["rerun"] = rerun

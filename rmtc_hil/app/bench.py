@@ -28,7 +28,7 @@ from rmtc_hil.config.drives import DriveProtocol
 from rmtc_hil.config.system import load_system, packaged_config
 from rmtc_hil.core.protocol.busload import Stuffing, bus_load, cia402_cycle_frames, odrive_cycle_frames
 from rmtc_hil.edge.loop import measure_floor
-from rmtc_hil.edge.telemetry import standard_channels
+from rmtc_hil.edge.telemetry import RecordingTarget, standard_channels
 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
 from rmtc_hil.errors import UsageError
 
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.sink == "rerun":
         with tempfile.NamedTemporaryFile(suffix=".rrd", delete=False) as fh:
             rrd_tmp = fh
-        sink = ProcessRerunSink(standard_channels(cfg.dual), rrd_path=rrd_tmp.name)
+        sink = ProcessRerunSink(standard_channels(cfg.dual), RecordingTarget(rrd_path=rrd_tmp.name))
     log.debug("config %s", path)
     log.info("%g s, %s, %d axes, pacing %s, sink %s", seconds, cfg.drives.protocol.value, len(cfg.drives.axes),
              cfg.loop.pacing.value, args.sink)

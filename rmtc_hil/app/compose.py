@@ -36,7 +36,14 @@ from rmtc_hil.edge.drives.factory import DriveGroup, build_drive_group
 from rmtc_hil.edge.loop import Clock, FixedRateLoop, LoopResult, LoopStats, SimClock, SimStamp
 from rmtc_hil.edge.rt import configure_from
 from rmtc_hil.edge.signals import stop_on_signals
-from rmtc_hil.edge.telemetry import EventLevel, NullSink, TelemetrySink, drive_event_path, standard_channels
+from rmtc_hil.edge.telemetry import (
+    EventLevel,
+    NullSink,
+    RecordingTarget,
+    TelemetrySink,
+    drive_event_path,
+    standard_channels,
+)
 from rmtc_hil.errors import ConfigError, RmtcError
 
 
@@ -315,7 +322,7 @@ def build_system(
                 # Rerun in a child process: the loop only copies rows into shared memory (no GIL sharing)
                 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
 
-                sink = ProcessRerunSink(channels, rrd_path=rrd, spawn_viewer=viewer, connect_addr=connect)
+                sink = ProcessRerunSink(channels, RecordingTarget(rrd, viewer, connect))
             else:
                 sink = NullSink(channels)
         closers.append(sink.close)

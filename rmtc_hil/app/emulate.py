@@ -28,7 +28,7 @@ import numpy as np
 from rmtc_hil.app import progress
 from rmtc_hil.config.emulator import FaultKind, load_emulator_config
 from rmtc_hil.edge.emulator.emulator import Emulator
-from rmtc_hil.edge.telemetry import Channels, TelemetrySink
+from rmtc_hil.edge.telemetry import Channels, RecordingTarget, TelemetrySink
 
 _SIGNAL_GLITCH_M = 1e-4
 
@@ -76,8 +76,8 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd or args.viewer or args.connect:
         from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink  # Rerun in its own process
 
-        sink = ProcessRerunSink(emulator_channels(tuple(s.name for s in config.stages)), rrd_path=args.rrd,
-                                spawn_viewer=args.viewer, connect_addr=args.connect, app_id="rmtc-hil-emulator")
+        sink = ProcessRerunSink(emulator_channels(tuple(s.name for s in config.stages)),
+                                RecordingTarget(args.rrd, args.viewer, args.connect, app_id="rmtc-hil-emulator"))
         sink.set_metadata({"source": "emulate", "config": args.config, "family": config.family.value,
                            "clock": config.clock.value, "seed": config.seed})
     try:

@@ -269,7 +269,7 @@ def write_telemetry(result: SimResult, *, rrd: str | None, viewer: bool, connect
     """Log the run through the telemetry layer: with only ``rrd``, a complete .rrd written offline;
     with ``viewer`` and/or ``connect`` (and ``rrd`` when given), a RerunSink, closed at the end.
     ``name`` becomes the recording's name. A non-loopback ``connect`` raises TelemetryError."""
-    from rmtc_hil.edge.telemetry import SinkKind, log_simulation, open_sink
+    from rmtc_hil.edge.telemetry import RecordingTarget, SinkKind, log_simulation, open_sink
 
     ch, t, table, meta = telemetry_table(result)
     if name:
@@ -277,8 +277,7 @@ def write_telemetry(result: SimResult, *, rrd: str | None, viewer: bool, connect
     if rrd is not None and not viewer and connect is None:
         log_simulation(rrd, ch, t, table, meta=meta)
         return
-    sink = open_sink(SinkKind.RERUN, ch, rrd_path=rrd, spawn_viewer=viewer, connect_addr=connect,
-                     app_id="rmtc-hil-sim")
+    sink = open_sink(SinkKind.RERUN, ch, RecordingTarget(rrd, viewer, connect, app_id="rmtc-hil-sim"))
     try:
         log_simulation(sink, ch, t, table, meta=meta)
     finally:

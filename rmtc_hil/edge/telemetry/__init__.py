@@ -18,7 +18,7 @@ from rmtc_hil.edge.telemetry.channels import (
 )
 from rmtc_hil.edge.telemetry.layout import EntityLayout, per_cycle_channels, rerun_layout
 from rmtc_hil.edge.telemetry.signals import SIGNALS, CycleRecord, Signal, View, standard_channels
-from rmtc_hil.edge.telemetry.sink import CycleRing, Event, MemorySink, NullSink, TelemetrySink
+from rmtc_hil.edge.telemetry.sink import CycleRing, Event, MemorySink, NullSink, RecordingTarget, TelemetrySink
 
 # Rerun is imported on first use only (0.3 s here, much more in the vcan VM): the daemon's cycle and
 # the null/memory sinks do not need it. The names of __all__ not imported above are rerun_sink's.
@@ -62,6 +62,7 @@ __all__ = [
     "EventLevel",
     "MemorySink",
     "NullSink",
+    "RecordingTarget",
     "RerunSink",
     "RrdContents",
     "Signal",

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rmtc_hil.edge.telemetry.channels import Channels, EventLevel
+from rmtc_hil.edge.telemetry.sink import RecordingTarget
 from rmtc_hil.errors import TelemetryError
 
 _HEAD, _TAIL, _CLOSED, _READY = range(4)
@@ -63,21 +64,18 @@ class ProcessRerunSink:
     def __init__(
         self,
         channels: Channels,
+        target: RecordingTarget,
         *,
-        rrd_path: str | os.PathLike[str] | None = None,
-        spawn_viewer: bool = False,
-        connect_addr: str | None = None,
-        app_id: str = "rmtc-hil",
         capacity: int = 1 << 14,
         event_capacity: int = 1024,
         start_timeout_s: float = 120.0,
     ) -> None:
         if capacity < 16:
             raise TelemetryError(f"capacity: expected >= 16 cycles, got {capacity}")
-        if connect_addr is not None:
+        if target.connect_addr is not None:
             from rmtc_hil.edge.telemetry.rerun_sink import viewer_url
 
-            viewer_url(connect_addr)  # refuse a non-loopback address here, with the caller's traceback
+            viewer_url(target.connect_addr)  # refuse a non-loopback address here, with the caller's traceback
         self.channels = channels
         self._n = len(channels)
         self._cap = capacity
@@ -91,9 +89,7 @@ class ProcessRerunSink:
         self._events: Any = ctx.Queue(maxsize=event_capacity)
         self._proc = ctx.Process(
             target=_child_main,
-            args=(self._shm.name, capacity, channels.paths,
-                  None if rrd_path is None else os.fspath(rrd_path), spawn_viewer, connect_addr, app_id,
-                  self._events, os.getpid()),
+            args=(self._shm.name, capacity, channels.paths, target, self._events, os.getpid()),
             name="rmtc-telemetry", daemon=True,
         )
         self._proc.start()
@@ -180,8 +176,8 @@ class ProcessRerunSink:
             self._shm.unlink()
 
 
-def _child_main(shm_name: str, capacity: int, paths: tuple[str, ...], rrd_path: str | None, spawn_viewer: bool,
-                connect_addr: str | None, app_id: str, events: Any, parent_pid: int) -> None:
+def _child_main(shm_name: str, capacity: int, paths: tuple[str, ...], target: RecordingTarget, events: Any,
+                parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # A child started after the loop went real time inherits SCHED_FIFO and the loop's CPU: it would
@@ -191,8 +187,7 @@ def _child_main(shm_name: str, capacity: int, paths: tuple[str, ...], rrd_path: 
 
     shm = shared_memory.SharedMemory(name=shm_name)
     ctl, kt, vals = _views(shm.buf, capacity, len(paths))
-    sink = RerunSink(Channels(paths), rrd_path=rrd_path, spawn_viewer=spawn_viewer, connect_addr=connect_addr,
-                     app_id=app_id)
+    sink = RerunSink(Channels(paths), target)
     ctl[_READY] = 1
     try:
         while True:

@@ -50,6 +50,7 @@ from rmtc_hil.edge.telemetry.sink import (
     EventQueue,
     MemorySink,
     NullSink,
+    RecordingTarget,
     TelemetrySink,
 )
 from rmtc_hil.errors import TelemetryError
@@ -290,11 +291,8 @@ class RerunSink:
     def __init__(
         self,
         channels: Channels,
+        target: RecordingTarget,
         *,
-        rrd_path: str | os.PathLike[str] | None = None,
-        spawn_viewer: bool = False,
-        connect_addr: str | None = None,
-        app_id: str = "rmtc-hil",
         capacity: int = DEFAULT_CAPACITY,
         event_capacity: int = DEFAULT_EVENT_CAPACITY,
         drain_period_s: float = DEFAULT_DRAIN_PERIOD_S,
@@ -302,6 +300,7 @@ class RerunSink:
         start_paused: bool = False,
         recording_name: str | None = None,
     ) -> None:
+        rrd_path, spawn_viewer, connect_addr = target.rrd_path, target.spawn_viewer, target.connect_addr
         if rrd_path is None and not spawn_viewer and connect_addr is None:
             raise TelemetryError("RerunSink: give at least one of rrd_path, spawn_viewer, connect_addr")
         if not (drain_period_s > 0 and math.isfinite(drain_period_s)):
@@ -333,7 +332,7 @@ class RerunSink:
         # that has already left any real-time policy/affinity inherited from the control loop.
         self._thread = threading.Thread(
             target=self._thread_main,
-            args=(app_id, url, spawn_viewer, viewer_port, recording_name),
+            args=(target.app_id, url, spawn_viewer, viewer_port, recording_name),
             name="telemetry-drain",
             daemon=True,
         )
@@ -608,23 +607,18 @@ class RerunSink:
 def open_sink(
     kind: SinkKind,
     channels: Channels,
-    *,
-    rrd_path: str | os.PathLike[str] | None = None,
-    spawn_viewer: bool = False,
-    connect_addr: str | None = None,
-    app_id: str = "rmtc-hil",
+    target: RecordingTarget | None = None,
     **options: Any,
 ) -> TelemetrySink:
-    """Build a sink. ``options`` go to RerunSink (capacity, drain_period_s, …) or MemorySink (max_cycles)."""
+    """Build a sink (a RerunSink records to ``target``). ``options`` go to RerunSink (capacity,
+    drain_period_s, …) or MemorySink (max_cycles)."""
     if not isinstance(kind, SinkKind):
         raise TelemetryError(f"sink kind {kind!r}: expected one of {[k.value for k in SinkKind]}")
     if kind is SinkKind.NULL:
         return NullSink(channels)
     if kind is SinkKind.MEMORY:
         return MemorySink(channels, **options)
-    return RerunSink(
-        channels, rrd_path=rrd_path, spawn_viewer=spawn_viewer, connect_addr=connect_addr, app_id=app_id, **options
-    )
+    return RerunSink(channels, target or RecordingTarget(), **options)
 
 
 def log_simulation(
@@ -656,7 +650,7 @@ def log_simulation(
     own = isinstance(sink_or_path, str | os.PathLike)
     sink: TelemetrySink
     if isinstance(sink_or_path, str | os.PathLike):
-        sink = RerunSink(channels, rrd_path=sink_or_path, app_id=app_id)
+        sink = RerunSink(channels, RecordingTarget(rrd_path=sink_or_path, app_id=app_id))
     else:
         sink = sink_or_path
     if sink.channels.paths != channels.paths:

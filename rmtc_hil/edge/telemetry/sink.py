@@ -7,8 +7,10 @@ buffer drops the sample and counts it in ``dropped``.
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
@@ -22,6 +24,17 @@ I64 = npt.NDArray[np.int64]
 
 DEFAULT_CAPACITY = 4096
 DEFAULT_EVENT_CAPACITY = 1024
+
+
+@dataclass(frozen=True)
+class RecordingTarget:
+    """Where a Rerun sink sends its recording: an .rrd file, a viewer it spawns, a running viewer's
+    address (any of them; at least one for a sink), and the application id the recording is filed under."""
+
+    rrd_path: str | os.PathLike[str] | None = None
+    spawn_viewer: bool = False
+    connect_addr: str | None = None
+    app_id: str = "rmtc-hil"
 
 
 @runtime_checkable
