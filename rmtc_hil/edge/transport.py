@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import logging
 import socket
 import time
@@ -194,17 +195,14 @@ class CanTransport:
         *,
         now_ns: Callable[[], int] = time.monotonic_ns,
         max_consecutive_tx_drops: int = DEFAULT_MAX_CONSECUTIVE_TX_DROPS,
-        interface: Interface | None = None,
-        channel: str | None = None,
-        bitrate: int | None = None,
+        open_sibling: Callable[[], can.BusABC] | None = None,
         max_events: int = 256,
     ) -> None:
         self.bus = bus
         self.now_ns = now_ns
         self.max_consecutive_tx_drops = max_consecutive_tx_drops
-        self.interface = interface
-        self.channel = channel
-        self.bitrate = bitrate
+        #: opens another bus on the same interface/channel (None: built on a bare bus, which has no sibling)
+        self._open_sibling = open_sibling
         self.stats = TransportStats()
         self.events: deque[BusEvent] = deque(maxlen=max_events)
         self.last_decode_error = _Last()
@@ -237,16 +235,14 @@ class CanTransport:
             bus,
             now_ns=now_ns,
             max_consecutive_tx_drops=max_consecutive_tx_drops,
-            interface=iface,
-            channel=channel,
-            bitrate=bitrate,
+            open_sibling=functools.partial(open_bus, iface, channel, bitrate),
         )
 
     def open_sibling_bus(self) -> can.BusABC:
         """Another python-can bus on the same interface/channel (for canopen's SDO phase)."""
-        if self.interface is None or self.channel is None:
+        if self._open_sibling is None:
             raise BusError("this transport was built on a bare bus; it cannot open a sibling bus")
-        return open_bus(self.interface, self.channel, self.bitrate)
+        return self._open_sibling()
 
     def close(self) -> None:
         """Shut the bus down; idempotent, never raises a CAN/OS error. send/poll raise BusError after it."""
