@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -383,31 +383,12 @@ class BatchStage:
         return y, v
 
 
-class _ScalarStage:
-    """Adapter: MassDamperPlant with the batch interface (floats)."""
-
-    def __init__(self, params: StageParams, *, position_m: float = 0.0,
-                 limits_m: tuple[float, float] | None = None) -> None:
-        self.plant = MassDamperPlant(params, position_m=position_m, limits_m=limits_m)
-
-    @property
-    def position_m(self) -> float:
-        return self.plant.position_m
-
-    @property
-    def velocity_mps(self) -> float:
-        return self.plant.velocity_mps
-
-    @property
-    def at_limit(self) -> bool:
-        return self.plant.at_limit
-
-    def step(self, u_v: float, dt_s: float, disturbance_v: float = 0.0) -> None:
-        self.plant.step(u_v, dt_s, disturbance_v)
+class _ScalarStage(MassDamperPlant):
+    """MassDamperPlant with the rest of the batch interface (floats): :meth:`add_state`."""
 
     def add_state(self, dx: float, dv: float) -> None:
-        self.plant.position_m += dx
-        self.plant.velocity_mps += dv
+        self.position_m += dx
+        self.velocity_mps += dv
 
 
 class _EncoderTap:
@@ -719,6 +700,24 @@ def _reference(traj: MinimumTimeTrajectory, period_s: float, n: int) -> tuple[Fl
     return t, yd, vd, ad
 
 
+class _Start(NamedTuple):
+    """What a run of either scenario starts from: its settings, period T [s], sample count N, seed
+    count, trajectory and the trajectory's reference (t, y_d, v_d, a_d at t = kT, k = 0..N)."""
+
+    settings: SimSettings
+    period_s: float
+    n_samples: int
+    n_seeds: int
+    trajectory: MinimumTimeTrajectory
+    reference: tuple[FloatArray, ...]
+
+
+def _start(sc: Scenario, seeds: Sequence[int]) -> _Start:
+    st = sc.settings
+    traj = sc.trajectory()
+    return _Start(st, st.period_s, st.n_samples, len(seeds), traj, _reference(traj, st.period_s, st.n_samples))
+
+
 def _modes(sc: Scenario, substeps: int, engine: str) -> dict[str, Any]:
     st = sc.settings
     if isinstance(sc, SingleStageScenario):
@@ -769,12 +768,7 @@ def _is_linear(p: StageParams) -> bool:
 
 def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool,
                 progress: Progress | None = None) -> list[SimResult]:
-    st = sc.settings
-    T = st.period_s
-    N = st.n_samples
-    n = len(seeds)
-    traj = sc.trajectory()
-    t, yd, vd, ad = _reference(traj, T, N)
+    st, T, N, n, traj, (t, yd, vd, ad) = _start(sc, seeds)
     sub = st.substeps_for([sc.disturbance])
     (noise,) = _noise(seeds, 1, N, sc.sensor)
     res = sc.sensor.resolution_m
@@ -834,12 +828,7 @@ def _run_single(sc: SingleStageScenario, seeds: Sequence[int], batch: bool,
 
 def _run_dual(sc: DualStageScenario, seeds: Sequence[int], batch: bool,
               progress: Progress | None = None) -> list[SimResult]:
-    st = sc.settings
-    T = st.period_s
-    N = st.n_samples
-    n = len(seeds)
-    traj = sc.trajectory()
-    t, yd, vd, ad = _reference(traj, T, N)
+    st, T, N, n, traj, (t, yd, vd, ad) = _start(sc, seeds)
     sub = st.substeps_for([sc.disturbance, sc.fine_disturbance])
     noise1, noise2 = _noise(seeds, 2, N, sc.sensor)
     res = sc.sensor.resolution_m
