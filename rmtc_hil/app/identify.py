@@ -48,11 +48,12 @@ import datetime
 import logging
 import math
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import yaml
@@ -430,6 +431,14 @@ class HoldPd:
         return max(-self.u_max, min(self.u_max, u))
 
 
+class StageLaw(Protocol):
+    """What :class:`BusExperiment` runs on the excited stage: ``step(t_s, y_m) -> u_v``."""
+
+    def step(self, t_s: float, y_m: float) -> float:
+        """The command [V] for the position ``y_m`` [m] (relative to the origin) at ``t_s`` [s]."""
+        ...
+
+
 class BusExperiment:
     """One stage's excitation on a :class:`~rmtc_hil.edge.drives.factory.DriveGroup` (cycle by cycle).
 
@@ -441,7 +450,7 @@ class BusExperiment:
         self,
         group: Any,
         stage: str,
-        controller: ExcitationController,
+        controller: StageLaw,
         holds: Mapping[str, HoldPd],
         n_cycles: int,
         period_s: float,
@@ -532,8 +541,71 @@ def _stage_setup(
         origin = 0.0  # the fine stroke is relative, ±R around 0
     if not half > 0:
         raise UsageError(f"{stage}: the start position {position_m} m leaves no travel inside the safety limits")
-    v_max = 0.3 * u_max * nominal.b / nominal.a if nominal.a > 0 else 0.3 * u_max * nominal.b
+    v_max = _v_max(nominal, u_max)
     return nominal, ExcitationLimits((-half, half), u_max, v_max), origin
+
+
+def _v_max(nominal: StageParams, u_max: float) -> float:
+    """The excitation's velocity limit for a model: 30 % of the steady speed at u_max."""
+    return 0.3 * u_max * nominal.b / nominal.a if nominal.a > 0 else 0.3 * u_max * nominal.b
+
+
+#: the probe's box: H and c anywhere within [1/u, u] × the config's nominal
+PROBE_UNCERTAINTY = 4.0
+#: the main experiment's box around the probe's estimate
+MAIN_UNCERTAINTY = 1.5
+
+
+def probe_seconds(seconds: float) -> float:
+    """The probe before a ``seconds`` excitation: 20 % of it, within [2.5, 4] s."""
+    return min(4.0, max(2.5, 0.2 * seconds))
+
+
+def probe_plan(nominal: StageParams, limits: ExcitationLimits, seconds: float, delay_s: float, period_s: float,
+               v_cap_mps: float | None = None) -> ExcitationPlan:
+    """The short, gentle first experiment on a stage known only by the config's rough ``nominal``.
+
+    Designed for any H, c within ×[1/4, 4] of it and Coulomb friction up to 45 % of u_max: the PD's
+    bandwidth capped for the drive's ``delay_s`` on the lightest stage of that box, sweeps sized for the
+    heaviest and most damped, twice the usual end margin (60 % of the half-travel), a velocity trip 4×
+    the nominal's (within ``v_cap_mps``), and the friction feed-forward learnt per direction."""
+    v_max = 4.0 * limits.v_max_mps if v_cap_mps is None else min(4.0 * limits.v_max_mps, v_cap_mps)
+    lim = ExcitationLimits(limits.travel_m, limits.u_max_v, v_max, margin_fraction=0.6)
+    width = FitOptions().filter_half_width_s
+    return design_excitation(nominal, lim, seconds, filter_half_width_s=width, delay_s=delay_s,
+                             uncertainty=PROBE_UNCERTAINTY, friction_v=0.45 * limits.u_max_v, adapt_friction=True,
+                             period_s=period_s)
+
+
+def main_plan(estimate: StageParams, limits: ExcitationLimits, seconds: float, delay_s: float, period_s: float,
+              v_cap_mps: float | None = None) -> ExcitationPlan:
+    """The excitation designed from the probe's ``estimate`` (H, c, C±): the usual bounds, for the drive's
+    delay, H and c within ×1.5 of it, friction 30 % off it (+ 3 % of u_max) and learnt per direction."""
+    v_max = _v_max(estimate, limits.u_max_v)
+    if v_cap_mps is not None:
+        v_max = min(v_max, v_cap_mps)
+    lim = ExcitationLimits(limits.travel_m, limits.u_max_v, v_max, limits.margin_fraction)
+    width = FitOptions().filter_half_width_s
+    c_est = max(estimate.coulomb_pos_v, estimate.coulomb_neg_v)
+    return design_excitation(estimate, lim, seconds, filter_half_width_s=width, delay_s=delay_s,
+                             uncertainty=MAIN_UNCERTAINTY, friction_v=0.3 * c_est + 0.03 * limits.u_max_v,
+                             adapt_friction=True, period_s=period_s)
+
+
+def estimate_from_probe(rec: StageRecording, options: FitOptions) -> StageParams | None:
+    """H, c, C± from the probe's record (its warnings and refusals are not the user's concern: it only
+    scales the next experiment); None when the fit fails or comes out implausible."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", IdentificationWarning)
+            fit = identify(rec, options).fit
+    except (IdentificationError, ValueError) as exc:
+        log.warning("%s: the probe's fit failed (%s); the excitation is designed from the config's nominal",
+                    rec.name, exc)
+        return None
+    if not (fit.h > 0 and fit.c >= 0 and math.isfinite(fit.h + fit.c)):
+        return None
+    return StageParams.from_h_c(fit.h, max(fit.c, 1e-9), max(fit.coulomb_pos_v, 0.0), max(fit.coulomb_neg_v, 0.0))
 
 
 def run_on_bus(args: argparse.Namespace) -> int:
@@ -594,9 +666,13 @@ def excite_stage(
     cfg: Any, group: Any, peer: Callable[[int], None] | None, lockstep: bool, stage: str, seconds: float,
     travel: float | None = None,
 ) -> tuple[StageRecording, float]:
-    """Run one stage's experiment on an enabled drive group; returns the record and its u limit."""
-    from rmtc_hil.edge.loop import FixedRateLoop
-    from rmtc_hil.edge.signals import stop_on_signals
+    """Run one stage's experiment on an enabled drive group; returns the record and its u limit.
+
+    Two experiments: a short, gentle probe designed for a stage anywhere within ×[1/4, 4] of the
+    config's nominal H and c (:func:`probe_plan`), fitted (while every stage is held) for the scale of
+    this stage, then the ``seconds`` excitation designed from that estimate (:func:`main_plan`); the
+    record returned is the second's."""
+    from rmtc_hil.app.compose import control_timing
 
     period = cfg.loop.period_s
     # Where is the stage now? Take a few cycles holding everything with zero torque.
@@ -610,17 +686,78 @@ def excite_stage(
         d.write(0.0, now)
     position = group[stage].read().position_m
     nominal, limits, origin = _stage_setup(cfg, stage, position, travel)
-    width = FitOptions().filter_half_width_s
-    plan: ExcitationPlan = design_excitation(nominal, limits, seconds, filter_half_width_s=width)
-    ctrl = ExcitationController(plan, period)
     holds = {}
     for d in group.drives:
         if d.name != stage:
             n, lim, _ = _stage_setup(cfg, d.name, d.read().position_m, None)
             holds[d.name] = HoldPd(n, lim.u_max_v, period)
-    n_cycles = math.floor(plan.total_s / period + 1e-9)
-    log.info("%s: %.1f s of excitation, |u| <= %.3g V, within ±%.3g m of %.6g m", stage, n_cycles * period,
+    tm = control_timing(cfg)
+    delay_s = tm.input_delay_s(period) + tm.torque_lag_s
+    v_cap = getattr(cfg.safety.coarse, "max_velocity_mps", None) if stage == "coarse" else None
+    options = FitOptions(input_delay_s=delay_s, u_limit_v=limits.u_max_v)
+
+    probe = probe_plan(nominal, limits, probe_seconds(seconds), delay_s, period, v_cap)
+    log.info("%s: a %.1f s probe, |u| <= %.3g V, within ±%.3g m of %.6g m", stage, probe.total_s,
              limits.u_max_v, (limits.travel_m[1] - limits.travel_m[0]) / 2, position)
+    probe_rec = _run_plan(cfg, group, peer, lockstep, stage, probe, origin, holds, f"probe {stage}")
+    result: list[StageParams | None] = []
+    worker = threading.Thread(target=lambda: result.append(estimate_from_probe(probe_rec, options)),
+                              name="rmtc-identify-probe-fit", daemon=True)
+    worker.start()
+    _hold_until(cfg, group, peer, lockstep, stage, origin, nominal, limits.u_max_v, holds,
+                lambda: not worker.is_alive())
+    worker.join()
+    estimate = result[0] if result else None
+    if estimate is not None:
+        log.info("%s: probe: H ≈ %.4g, c ≈ %.4g, C± ≈ %.3g/%.3g V", stage, estimate.h, estimate.c,
+                 estimate.coulomb_pos_v, estimate.coulomb_neg_v)
+        plan = main_plan(estimate, limits, seconds, delay_s, period, v_cap)
+    else:
+        width = FitOptions().filter_half_width_s
+        plan = design_excitation(nominal, limits, seconds, filter_half_width_s=width)
+    log.info("%s: %.1f s of excitation, |u| <= %.3g V, within ±%.3g m of %.6g m", stage, plan.total_s,
+             limits.u_max_v, (limits.travel_m[1] - limits.travel_m[0]) / 2, position)
+    rec = _run_plan(cfg, group, peer, lockstep, stage, plan, origin, holds, f"identify {stage}")
+    return rec, limits.u_max_v
+
+
+class _HoldLaw:
+    """The excited stage held at its origin by a PD (between the probe and the excitation)."""
+
+    def __init__(self, pd: HoldPd, origin_m: float, done: Callable[[], bool], stop: Callable[[], None]) -> None:
+        self.pd, self.origin_m, self.done, self.stop = pd, origin_m, done, stop
+
+    def step(self, t_s: float, y_m: float) -> float:
+        """The hold effort for the stage at ``y_m`` (relative to the origin); stops the loop once done."""
+        if self.done():
+            self.stop()
+        return self.pd.step(y_m)
+
+
+def _hold_until(cfg: Any, group: Any, peer: Callable[[int], None] | None, lockstep: bool, stage: str,
+                origin: float, nominal: StageParams, u_max: float, holds: Mapping[str, HoldPd],
+                done: Callable[[], bool]) -> None:
+    """Keep the loop (SYNC, the drives' set-points and watchdogs) running, every stage held, until ``done()``."""
+    from rmtc_hil.edge.loop import FixedRateLoop
+
+    period = cfg.loop.period_s
+    loop = FixedRateLoop.from_config(lambda k, t: None, cfg.loop)
+    law = _HoldLaw(HoldPd(nominal, u_max, period), origin, done, lambda: loop.stop("done"))
+    limit = 600_000  # 10 min at 1 kHz: a fit never takes that long
+    exp = BusExperiment(group, stage, law, holds, limit, period, peer=peer, lockstep=lockstep, origin_m=origin)
+    loop.cycle = exp.cycle
+    loop.run(max_cycles=limit)
+
+
+def _run_plan(cfg: Any, group: Any, peer: Callable[[int], None] | None, lockstep: bool, stage: str,
+              plan: ExcitationPlan, origin: float, holds: Mapping[str, HoldPd], label: str) -> StageRecording:
+    """One excitation plan on the bus, the other stages held; its record (t, applied u, y)."""
+    from rmtc_hil.edge.loop import FixedRateLoop
+    from rmtc_hil.edge.signals import stop_on_signals
+
+    period = cfg.loop.period_s
+    ctrl = ExcitationController(plan, period)
+    n_cycles = math.floor(plan.total_s / period + 1e-9)
     loop = FixedRateLoop.from_config(lambda k, t: None, cfg.loop)
     exp = BusExperiment(
         group, stage, ctrl, holds, n_cycles, period, peer=peer, lockstep=lockstep, origin_m=origin,
@@ -637,7 +774,7 @@ def excite_stage(
     try:
         total_s = n_cycles * period
         with (
-            progress.bar(f"identify {stage}", total=total_s, unit="s", bar_format=progress.SECONDS_FORMAT) as bar,
+            progress.bar(label, total=total_s, unit="s", bar_format=progress.SECONDS_FORMAT) as bar,
             progress.Ticker(lambda: progress.set_to(bar, min(exp.count, n_cycles) * period), active=not bar.disable,
                             avoid_cpus=None),
         ):
@@ -649,7 +786,7 @@ def excite_stage(
                 d.write(0.0, time.monotonic_ns())
     if aborted:
         raise KeyboardInterrupt(aborted[0])
-    return exp.recording(), limits.u_max_v
+    return exp.recording()
 
 
 def _term_signals() -> tuple[Any, ...]:

@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from rmtc_hil.core.identify import StageRecording
 from rmtc_hil.core.plant import Encoder, MassDamperPlant, StageParams
+from rmtc_hil.core.timing import DriveTiming, DriveTimingModel, advance_period
 from rmtc_hil.errors import SafetyTrip
 
 FloatArray = NDArray[np.float64]
@@ -136,6 +137,14 @@ class ExcitationPlan:
     u_max_v: float
     v_max_mps: float
     travel_m: tuple[float, float]
+    #: gain of the friction feed-forward learnt per direction [V/(m·s)] (0: none, the law as before): while
+    #: the reference moves one way, that direction's level integrates the tracking error (module docstring)
+    ki_friction_v_per_ms: float = 0.0
+    friction_max_v: float = 0.0  #: the learnt levels are kept within [0, this]
+    #: beyond this lag [m] the learnt level also ramps at ``friction_rate_v_per_s`` (breakaway search: a
+    #: stage stuck on friction the PD cannot beat; as far ahead, it ramps down); 0: never
+    friction_lag_m: float = 0.0
+    friction_rate_v_per_s: float = 0.0
     segments: tuple[Segment, ...] = field(default=(), repr=False)
     _starts: tuple[float, ...] = field(default=(), init=False, repr=False, compare=False)
 
@@ -215,12 +224,31 @@ def design_excitation(
     filter_half_width_s: float = 0.05,
     n_tones: int = 10,
     multisine_velocity_ratio: float = 0.6,
+    delay_s: float = 0.0,
+    uncertainty: float = 1.0,
+    friction_v: float | None = None,
+    adapt_friction: bool = False,
+    period_s: float = 1e-3,
 ) -> ExcitationPlan:
     """Bound every amplitude by the limits, using the rough ``nominal`` model for scaling.
 
     ``filter_half_width_s`` is the fit's kernel half-width W (:class:`~rmtc_hil.core.identify.FitOptions`):
     the tones stay below its pass band (≈ 0.5/W Hz) and each sweep lasts at least 5·W, so the fit
     keeps samples from every pass (it drops about 1.5·W at each reversal).
+
+    For a stage whose drive and model are not well known (the bus experiment; all default to the
+    design as it was):
+
+    - ``delay_s``: the drive's input delay + current-loop lag [s]; with the velocity filter's own lag
+      and the hold (``period_s``) it caps the PD's bandwidth so the delay costs at most ≈ 17° there;
+    - ``uncertainty`` u ≥ 1: H and c may each be anywhere in [1/u, u] × the nominal: the sweep speeds
+      and ramps are sized for the slowest and heaviest stage of that box, the PD's damping for the
+      heaviest, its bandwidth cap for the lightest, the multisine's excursion for the worst;
+    - ``friction_v``: the Coulomb level the PD must be able to overcome besides the nominal one
+      (default: the larger of the nominal and 10 % of u_max, as before);
+    - ``adapt_friction``: learn a Coulomb feed-forward per direction (:class:`ExcitationController`),
+      so friction the stiffness cannot take (a stiff PD is not possible behind a delay) does not
+      leave the stage lagging or stuck.
     """
     filter_band_hz = 0.5 / filter_half_width_s
     min_pass_s = 5.0 * filter_half_width_s
@@ -230,7 +258,13 @@ def design_excitation(
         raise ValueError(f"n_tones: expected >= 3 (the multisine is the acceleration content for H), got {n_tones}")
     if not multisine_velocity_ratio > 0:
         raise ValueError(f"multisine_velocity_ratio: expected > 0 (never sweeps alone), got {multisine_velocity_ratio}")
+    if not (math.isfinite(uncertainty) and uncertainty >= 1.0):
+        raise ValueError(f"uncertainty: expected a factor >= 1, got {uncertainty}")
+    if not (math.isfinite(delay_s) and delay_s >= 0.0):
+        raise ValueError(f"delay_s: expected >= 0, got {delay_s}")
     H0, c0 = nominal.h, nominal.c
+    H_hi, c_hi = H0 * uncertainty, c0 * uncertainty  # the heaviest, most damped stage of the box
+    H_lo, c_lo = H0 / uncertainty, c0 / uncertainty
     C0 = max(nominal.coulomb_pos_v, nominal.coulomb_neg_v, nominal.breakaway_pos_v, nominal.breakaway_neg_v)
     u_max = limits.u_max_v
     span = (1.0 - limits.margin_fraction) * limits.half_travel_m
@@ -239,13 +273,13 @@ def design_excitation(
     budget = 0.45 * u_max - C0
     if budget <= 0:
         raise ValueError(f"u_max_v: {u_max} V cannot overcome the nominal friction {C0} V with margin")
-    v_torque = budget / c0 if c0 > 0 else math.inf
+    v_torque = budget / c_hi if c_hi > 0 else math.inf
     # Long travel, short run: shrink the span until two rounds of the three speeds fit.
     while True:
         v_pass = 2.0 * span / min_pass_s
         v_top = min(0.8 * limits.v_max_mps, v_torque, v_pass)
         speeds = (v_top, 0.55 * v_top, 0.3 * v_top)
-        accel = min(0.2 * u_max / H0, v_top * v_top / (0.2 * span))  # ramps use ≤ 10 % of the span each
+        accel = min(0.2 * u_max / H_hi, v_top * v_top / (0.2 * span))  # ramps use ≤ 10 % of the span each
         accel = max(accel, v_top * v_top / span)
         needed = 2 * sum(_move_duration(2 * span, v, accel) for v in speeds) + 2 * _move_duration(span, v_top, accel)
         if needed <= 0.9 * duration_s or span < 1e-3 * limits.half_travel_m:
@@ -257,11 +291,26 @@ def design_excitation(
     # reference by at most 40 % of the margin.
     f_pd = pd_bandwidth_hz if pd_bandwidth_hz is not None else min(2.0, 0.15 * filter_band_hz)
     wn = 2 * math.pi * f_pd
-    c_unc = max(C0, 0.1 * u_max) + 0.3 * c0 * v_top
+    c_fric = max(C0, 0.1 * u_max) if friction_v is None else friction_v
+    c_unc = c_fric + 0.3 * c_hi * v_top
     kp = max(H0 * wn * wn, c_unc / (0.4 * margin))
-    wn = math.sqrt(kp / H0)
+    w_filter = 0.3  # ExcitationController's velocity filter
+    if delay_s > 0.0 or uncertainty > 1.0:
+        # what the loop cannot see: the delay, the hold (T/2) and the velocity filter's lag
+        lag = delay_s + period_s * (0.5 + w_filter / (1.0 - w_filter))
+        w_cap = 0.3 / lag  # ≈ 17° of phase at the crossover
+        kp = min(kp, H_lo * w_cap * w_cap)
+        # damping ≥ 0.7 on the heaviest stage of the box, the D-loop's own crossover below the cap
+        # on the lightest
+        kd = min(max(2 * 0.7 * math.sqrt(kp * H_hi) - c_lo, 0.0), max(2.0 * H_lo * w_cap - c_lo, 0.0))
+        wn = math.sqrt(kp / H0)
+    else:
+        wn = math.sqrt(kp / H0)
+        kd = max(2 * 0.7 * wn * H0 - c0, 0.0)
     f_pd = wn / (2 * math.pi)
-    kd = max(2 * 0.7 * wn * H0 - c0, 0.0)
+    # learnt friction: an integral action gated by the direction of the reference, well below the PD
+    # (the slowest stage of the box: ω = √(kp/H_hi)); its level is kept within the torque budget
+    ki = 0.2 * kp * math.sqrt(kp / H_hi) if adapt_friction else 0.0
     # Multisine: log-spaced tones from 2·f_pd to the filter band, Schroeder phases.
     f_hi = filter_band_hz
     f_lo = min(2.0 * f_pd, 0.4 * f_hi)
@@ -271,7 +320,8 @@ def design_excitation(
     phases = -np.pi * k * (k - 1) / n_tones
     omega = 2 * np.pi * freqs
     # Closed-loop response of the nominal stage to an input torque: y/u = 1/(kp − Hω² + j(c + kd)ω).
-    resp = 1.0 / (kp - H0 * omega**2 + 1j * (c0 + kd) * omega)  # position per torque
+    box = [(H0, c0)] if uncertainty == 1.0 else [(h, c) for h in (H_lo, H0, H_hi) for c in (c_lo, c0, c_hi)]
+    resps = [1.0 / (kp - h * omega**2 + 1j * (c + kd) * omega) for h, c in box]  # position per torque
     # Peaks of the actual sums (Schroeder phases keep the crest factor low), on a fine grid.
     tg = np.arange(0.0, min(duration_s, 10.0), 0.2 / f_hi)[:, None]
 
@@ -280,8 +330,8 @@ def design_excitation(
 
     unit = np.ones(n_tones, dtype=np.complex128)
     u_peak = peak(unit)
-    v_peak = peak(1j * omega * resp)
-    x_peak = peak(resp)
+    v_peak = max(peak(1j * omega * r) for r in resps)
+    x_peak = max(peak(r) for r in resps)
     # The multisine is scaled by |ṙ|/v_top (see ExcitationPlan.multisine_v): its velocity stays below
     # a fraction of the sweep speed at every speed, so the velocity does not reverse during a sweep.
     amp = min(0.35 * u_max / u_peak, multisine_velocity_ratio * speeds[0] / v_peak, 0.35 * margin / x_peak)
@@ -300,12 +350,16 @@ def design_excitation(
         phases_rad=tuple(float(p) for p in phases),
         kp_v_per_m=float(kp),
         kd_v_per_mps=float(kd),
-        ff_h=H0,
-        ff_c=c0,
+        ff_h=H_lo,  # the box's lightest, least damped stage: the feed-forward never leads the stage
+        ff_c=c_lo,
         ff_coulomb_v=0.5 * (nominal.coulomb_pos_v + nominal.coulomb_neg_v),
         u_max_v=u_max,
         v_max_mps=limits.v_max_mps,
         travel_m=limits.travel_m,
+        ki_friction_v_per_ms=float(ki),
+        friction_max_v=float(0.45 * u_max) if adapt_friction else 0.0,
+        friction_lag_m=float(0.3 * margin) if adapt_friction else 0.0,
+        friction_rate_v_per_s=float(0.45 * u_max / (3.0 * min_pass_s)) if adapt_friction else 0.0,
     )
 
 
@@ -323,9 +377,15 @@ class ExcitationController:
     w: float = 0.3
     _prev_y: float | None = field(default=None, init=False)
     _v: float = field(default=0.0, init=False)
+    _friction: list[float] = field(default_factory=lambda: [0.0, 0.0], init=False)  #: learnt (+, −) levels [V]
 
     def reset(self) -> None:
-        self._prev_y, self._v = None, 0.0
+        self._prev_y, self._v, self._friction = None, 0.0, [0.0, 0.0]
+
+    @property
+    def learnt_friction_v(self) -> tuple[float, float]:
+        """The friction feed-forward learnt so far, (moving +, moving −) [V] (0 without ``ki_friction``)."""
+        return self._friction[0], self._friction[1]
 
     @property
     def velocity_estimate_mps(self) -> float:
@@ -344,12 +404,23 @@ class ExcitationController:
             raise SafetyTrip(f"identification: velocity {self._v:.4g} m/s exceeds the limit {p.v_max_mps:.4g} m/s")
         r, rd, rdd = p.reference(t_s)
         sgn = 1.0 if rd > 0 else (-1.0 if rd < 0 else 0.0)
+        learnt = 0.0
+        if p.ki_friction_v_per_ms > 0.0 and sgn != 0.0:
+            i = 0 if sgn > 0 else 1
+            lag = sgn * (r - y_m)
+            level = self._friction[i] + p.ki_friction_v_per_ms * self.period_s * lag
+            # behind and not catching up (slower than the reference), or as far ahead and not falling back
+            behind = lag > 0.0 and sgn * self._v < 0.3 * abs(rd)
+            ahead = lag < 0.0 and sgn * self._v > abs(rd)
+            if p.friction_lag_m > 0.0 and abs(lag) > p.friction_lag_m and (behind or ahead):
+                level += math.copysign(p.friction_rate_v_per_s * self.period_s, lag)
+            self._friction[i] = learnt = min(max(level, 0.0), p.friction_max_v)
         u = (
             p.kp_v_per_m * (r - y_m)
             + p.kd_v_per_mps * (rd - self._v)
             + p.ff_h * rdd
             + p.ff_c * rd
-            + p.ff_coulomb_v * sgn
+            + (p.ff_coulomb_v + learnt) * sgn
             + p.multisine_v(t_s)
         )
         return max(-p.u_max_v, min(p.u_max_v, u))
@@ -362,13 +433,20 @@ def simulate_excitation(
     period_s: float = 1e-3,
     *,
     input_delay_s: float = 0.0,
+    timing: DriveTiming | None = None,
     name: str = "stage",
     progress: Callable[[float], None] | None = None,
 ) -> StageRecording:
     """Run the closed-loop experiment in simulation: y_k = encoder(plant at t_k), u_k acts from
-    t_k + ``input_delay_s`` (< one period) to t_{k+1} + ``input_delay_s``."""
+    t_k + ``input_delay_s`` (< one period) to t_{k+1} + ``input_delay_s``.
+
+    With ``timing`` (a drive's :class:`~rmtc_hil.core.timing.DriveTiming`, instead of
+    ``input_delay_s``) u_k goes through that drive's set-point pipeline, current-loop lag and torque
+    quantum, as on the bus; the recorded u is the quantised command, as the bus records it."""
     if not 0.0 <= input_delay_s < period_s:
         raise ValueError(f"input_delay_s: expected 0 <= d < period_s, got {input_delay_s}")
+    if timing is not None and input_delay_s > 0.0:
+        raise ValueError("give input_delay_s or timing, not both")
     ctrl = ExcitationController(plan, period_s)
     n = math.floor(plan.total_s / period_s + 1e-9)
     t = np.arange(n) * period_s
@@ -376,10 +454,18 @@ def simulate_excitation(
     y = np.empty(n)
     every = max(n // 100, 1)
     u_prev = 0.0
+    model = DriveTimingModel(timing, period_s) if timing is not None else None
+
+    def step(inputs: list[Any], t0: float, dt: float) -> None:
+        plant.step(float(inputs[0]), dt)
+
     for k in range(n):
         y[k] = encoder.measure(plant.position_m)
         u[k] = ctrl.step(float(t[k]), float(y[k]))
-        if input_delay_s > 0.0:
+        if model is not None:
+            u[k] = float(model.push(float(u[k])))
+            advance_period([model], step, lambda i: None, period_s)
+        elif input_delay_s > 0.0:
             plant.step(u_prev, input_delay_s)
             plant.step(float(u[k]), period_s - input_delay_s)
         else:
