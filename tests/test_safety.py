@@ -308,6 +308,214 @@ def test_safety_config_from_yaml_mapping() -> None:
         build(SafetyConfig, {"fine": {"range_action": "bounce"}}, file="run.yaml")
 
 
+# ------------------------------------------------------------------ reporting, boundaries, counters
+# (these pin what tools/mutation.sh found unchecked: the exact status and event log, each limit's
+# comparison at its boundary, and each clamp's direction; docs/testing.md, "Mutation score")
+
+_FRESH_STATUS: dict[str, object] = {
+    "mode": "disabled", "fault": None, "fault_message": None, "fault_cycle": None, "holding": False,
+    "hold_cycles": 0, "recoveries": 0, "missing_frames": {"coarse": 0, "fine": 0}, "u_clamps": 0,
+    "rate_clamps": 0, "range_clamps": 0, "error_passive_count": 0, "suppressed_trips": 0,
+}
+
+
+def test_a_new_supervisor_is_disabled_and_reports_nothing() -> None:
+    sup = Supervisor(_cfg(), T)
+    assert sup.status() == _FRESH_STATUS
+    assert sup.fault is None and sup.fault_message == "" and sup.fault_k is None and sup.fault_text() == "none"
+    assert sup.holding is False and sup.recovered is False and sup.gap_cycles == 0 and not sup.step_controller
+    assert not sup.take_disable() and not sup.take_reanchor()  # nothing requested yet
+    assert sup.events.maxlen == 256 and not sup.events
+    sup.enable()  # before any cycle: the event is stamped cycle 0, time 0
+    assert list(sup.events) == [(0, 0, "enable", "enabled")]
+
+
+def test_status_counts_every_kind_of_event_under_its_name() -> None:
+    sup, h = _enabled(coarse=CoarseLimits(-0.01, 0.1, u_max_v=5.0, du_max_v_per_s=1000.0))
+    h.cycle(u=(0.5, 3.0))  # fine |u| clamped to 2
+    h.cycle(pos=(0.0, 1e-4), u=(0.5, 1.0))  # fine at +R pushing out: range clamp
+    h.cycle(u=(4.0, 0.0))  # coarse du = 3.5 V > 1 V: rate clamp to 1.5 V
+    h.cycle(fresh=(False, True))  # one held cycle (1.5 V)
+    h.cycle()  # recovered; the request of 0 V is a second rate clamp (to 0.5 V)
+    sup.observe_bus(False, True)
+    sup.observe_bus(False, False)
+    h.cycle(fresh=(False, False))
+    assert sup.status() == {
+        "mode": "enabled", "fault": None, "fault_message": None, "fault_cycle": None, "holding": True,
+        "hold_cycles": 2, "recoveries": 1, "missing_frames": {"coarse": 2, "fine": 1}, "u_clamps": 1,
+        "rate_clamps": 2, "range_clamps": 1, "error_passive_count": 1, "suppressed_trips": 0,
+    }
+    k_trip = h.k
+    h.cycle(pos=(0.2, 0.0))  # fresh again, then beyond max_position_m: trips at this cycle
+    sup.observe_drive(COARSE, True, "EMCY")  # suppressed
+    st = sup.status()
+    assert (st["mode"], st["fault"], st["fault_cycle"]) == ("fault", "position_limit", k_trip)
+    assert st["suppressed_trips"] == 1
+    assert st["fault_message"] == "coarse at 0.2 m, outside [-0.01, 0.1] m"
+
+
+def test_the_event_log_records_each_action_with_its_cycle_and_time() -> None:
+    sup = Supervisor(_cfg(), T)
+    h = Harness(sup)
+    h.cycle()  # k = 0 at 1 ms
+    sup.enable()
+    sup.observe_bus(False, True)  # counted, not tripped (trip_on_error_passive false)
+    h.cycle(fresh=(False, True))  # k = 1 at 2 ms: held
+    h.cycle()  # k = 2 at 3 ms: recovered
+    sup.disable()
+    sup.enable()
+    h.cycle(pos=(0.0, 0.0))  # k = 3 at 4 ms
+    sup.check_following(0.5, 0.0)
+    sup.clear()
+    assert [tuple(e) for e in sup.events] == [
+        (0, 1 * P_NS, "enable", "enabled"),
+        (0, 1 * P_NS, "error_passive", "CAN controller error passive"),
+        (2, 3 * P_NS, "recovered", "coarse: fresh frames after 1 missing cycle(s)"),
+        (2, 3 * P_NS, "disable", "disabled"),
+        (2, 3 * P_NS, "enable", "enabled"),
+        (3, 4 * P_NS, "trip", "following_error: |reference − position| = 0.5 m > 0.001 m "
+                               "(reference 0.5 m, position 0 m)"),
+        (3, 4 * P_NS, "clear", "cleared following_error: |reference − position| = 0.5 m > 0.001 m "
+                                "(reference 0.5 m, position 0 m)"),
+    ]
+
+
+def test_the_event_log_keeps_the_last_event_capacity_events() -> None:
+    sup = Supervisor(_cfg(), T, event_capacity=4)
+    for k in range(5):
+        sup.begin_cycle(k, k * P_NS)
+        sup.enable()
+        sup.disable()
+    assert [(e.k, e.kind) for e in sup.events] == [(3, "enable"), (3, "disable"), (4, "enable"), (4, "disable")]
+
+
+def test_trip_messages_name_the_cause() -> None:
+    sup, _ = _enabled(trip_on_error_passive=True)
+    sup.observe_bus(False, True)
+    assert sup.fault_text() == "error_passive: CAN controller error passive"
+    with pytest.raises(SafetyTrip, match=r"^fault latched \(error_passive: CAN controller error passive\); "
+                                         r"clear it first$"):
+        sup.enable()
+    sup, _ = _enabled()
+    sup.heartbeat_lost(COARSE)
+    assert sup.fault_message == "drive coarse: heartbeat lost"
+    sup, _ = _enabled()
+    sup.observe_drive(FINE, True, None)
+    assert (sup.fault, sup.fault_message) == (FaultReason.DRIVE_FAULT, "drive fine: no reason given")
+
+
+def test_clear_forgets_the_fault_and_the_gap_before_it() -> None:
+    """After a MISSING_FRAMES trip and clear, the next fresh frame is FRESH: the gap ended with the
+    fault (no recovery is counted for it), and missing frames are counted from zero again."""
+    sup, h = _enabled()
+    for _ in range(4):
+        h.cycle(fresh=(False, True))
+    assert sup.fault is FaultReason.MISSING_FRAMES and sup.recoveries == 0
+    assert sup.clear()
+    assert (sup.fault, sup.fault_message, sup.fault_k) == (None, "", None)
+    assert sup.status()["fault_cycle"] is None and sup.status()["fault_message"] is None
+    sts, _ = h.cycle()
+    assert sts == [FrameStatus.FRESH, FrameStatus.FRESH] and sup.recoveries == 0 and not sup.holding
+    sts, _ = h.cycle(fresh=(False, True))
+    assert sts[COARSE] is FrameStatus.HOLD and sup.missing_frames(COARSE) == 5
+
+
+def test_a_frame_exactly_frame_max_age_old_is_fresh() -> None:
+    _, h = _enabled()  # frame_max_age_s 2 ms
+    sts, _ = h.cycle(age_ns=2_000_000)
+    assert sts == [FrameStatus.FRESH, FrameStatus.FRESH]
+    sts, _ = h.cycle(age_ns=2_000_001)
+    assert sts == [FrameStatus.HOLD, FrameStatus.HOLD]
+
+
+def test_limits_are_inclusive() -> None:
+    """At a limit is allowed; beyond it trips (position, overspeed, following error)."""
+    sup, h = _enabled()
+    h.cycle(pos=(-0.01, 0.0))  # at min_position_m, then at max_position_m
+    h.cycle(pos=(0.1, 0.0))
+    sup.check_following(1e-3, 0.0)  # |e| exactly following_error_m, both signs
+    sup.check_following(0.0, 1e-3)
+    assert sup.mode is Mode.ENABLED, sup.fault_text()
+    v_max = 0.5
+    sup, h = _enabled(coarse=CoarseLimits(-0.01, 0.1, u_max_v=5.0, max_velocity_mps=v_max))
+    h.cycle(pos=(v_max * T, 0.0))  # from 0: exactly v_max·T in one period
+    assert sup.mode is Mode.ENABLED, sup.fault_text()
+
+
+def test_the_first_frame_after_enable_is_not_a_step() -> None:
+    """Enabled before any frame, the first one (far from 0) is not judged as a move from 0."""
+    sup = Supervisor(_cfg(coarse=CoarseLimits(-0.01, 0.1, u_max_v=5.0, max_velocity_mps=0.5)), T)
+    sup.enable()
+    h = Harness(sup)
+    h.cycle(pos=(0.05, 0.0))
+    assert sup.mode is Mode.ENABLED, sup.fault_text()
+
+
+def test_fine_range_clamp_counts_and_directions() -> None:
+    sup, h = _enabled()  # fine ±1e-4 m, clamp
+    _, out = h.cycle(pos=(0.0, 1e-4), u=(0.0, 0.0))  # at +R, no command: nothing clamped
+    assert out[1] == 0.0 and sup.range_clamps == 0
+    _, out = h.cycle(pos=(0.0, 1e-4), u=(0.0, 0.5))  # at +R, outward
+    assert out[1] == 0.0 and sup.range_clamps == 1
+    _, out = h.cycle(pos=(0.0, 1e-4), u=(0.0, -0.5))  # at +R, inward: passes
+    assert out[1] == -0.5
+    _, out = h.cycle(pos=(0.0, -1e-4), u=(0.0, 0.0))
+    assert out[1] == 0.0 and sup.range_clamps == 1
+    _, out = h.cycle(pos=(0.0, -1e-4), u=(0.0, 0.5))  # at −R, inward: passes
+    assert out[1] == 0.5
+    _, out = h.cycle(pos=(0.0, -1e-4), u=(0.0, -0.5))  # at −R, outward
+    assert out[1] == 0.0 and sup.range_clamps == 2
+
+
+def test_u_clamp_at_and_within_the_tolerance() -> None:
+    """|u| = u_max exactly is not a clamp; up to 1e-9 relative beyond it is clamped even when
+    trip_on_u_limit is set (rounding); beyond that it trips."""
+    sup, h = _enabled(coarse=CoarseLimits(-0.01, 0.1, u_max_v=5.0, trip_on_u_limit=True))
+    _, out = h.cycle(u=(5.0, -2.0))
+    assert out == [5.0, -2.0] and sup.u_clamps == 0
+    _, out = h.cycle(u=(-5.0, 2.0))
+    assert out == [-5.0, 2.0] and sup.u_clamps == 0
+    for u in (5.0 * (1.0 + 1e-9), 5.0 * (1.0 + 5e-10)):
+        _, out = h.cycle(u=(u, 0.0))
+        assert out[0] == 5.0 and sup.mode is Mode.ENABLED
+    assert sup.u_clamps == 2
+    _, out = h.cycle(u=(5.0 * (1.0 + 3e-9), 0.0))
+    assert out[0] == 0.0 and sup.fault is FaultReason.TORQUE_LIMIT
+
+
+def test_u_clamp_keeps_the_sign_below_one_volt() -> None:
+    sup, h = _enabled(fine=FineLimits(range_m=1e-4, u_max_v=0.5))
+    _, out = h.cycle(u=(0.0, 0.8))
+    assert out[1] == 0.5
+    _, out = h.cycle(u=(0.0, -0.8))
+    assert out[1] == -0.5 and sup.u_clamps == 2
+
+
+def test_rate_clamp_downwards_at_and_within_the_tolerance() -> None:
+    sup, h = _enabled(coarse=CoarseLimits(-0.01, 0.1, u_max_v=5.0, du_max_v_per_s=1000.0,
+                                          trip_on_rate_limit=True))  # 1 V per cycle
+    outs = [h.cycle(u=(u, 0.0))[1][0] for u in (1.0, 2.0, 1.0, 0.0, -1.0)]  # steps of exactly 1 V
+    assert outs == [1.0, 2.0, 1.0, 0.0, -1.0] and sup.rate_clamps == 0
+    _, out = h.cycle(u=(-2.0 - 1e-9, 0.0))  # 1 V (1 + 1e-9): within the tolerance, clamped
+    assert out[0] == -2.0 and sup.rate_clamps == 1 and sup.mode is Mode.ENABLED
+    _, out = h.cycle(u=(-3.0 - 5e-10, 0.0))
+    assert out[0] == -3.0 and sup.rate_clamps == 2
+    _, out = h.cycle(u=(-4.0 - 3e-9, 0.0))
+    assert out[0] == 0.0 and sup.fault is FaultReason.RATE_LIMIT
+
+
+def test_rate_clamp_directions_below_one_volt_per_cycle() -> None:
+    sup, h = _enabled(coarse=CoarseLimits(-0.01, 0.1, u_max_v=5.0, du_max_v_per_s=500.0))  # 0.5 V per cycle
+    outs = [h.cycle(u=(u, 0.0))[1][0] for u in (0.8, 0.8, -0.8, -0.8, -0.8)]
+    assert outs == pytest.approx([0.5, 0.8, 0.3, -0.2, -0.7], abs=1e-12) and sup.rate_clamps == 4
+
+
+def test_fine_rate_limit_uses_the_period() -> None:
+    sup, h = _enabled(fine=FineLimits(range_m=1e-4, u_max_v=2.0, du_max_v_per_s=200.0))  # 0.2 V per 1 ms cycle
+    outs = [h.cycle(u=(0.0, 1.0))[1][1] for _ in range(3)]
+    assert outs == pytest.approx([0.2, 0.4, 0.6], abs=1e-12) and sup.rate_clamps == 3
+
+
 # ------------------------------------------------------------------ closed loop on a simulated clock
 
 
