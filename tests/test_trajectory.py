@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from decimal import Decimal, getcontext
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
+from rmtc_hil.core import trajectory
 from rmtc_hil.core.trajectory import plan
 from rmtc_hil.errors import TrajectoryError
 
@@ -180,3 +182,111 @@ def test_nominal_input() -> None:
     traj = plan(10, 5, -0.1)
     u = traj.nominal_input([-0.1, 0.1, 0.3, 0.4])
     assert list(u) == [0.0, -1.0, 1.0, 0.0]
+
+
+# ------------------------------------------------------------------ helpers, conventions, messages
+# (what tools/mutation.sh found unchecked; docs/testing.md, "Mutation score")
+
+
+def _ln1p_decimal(x: float) -> Decimal:
+    return (Decimal(1) + Decimal(x)).ln()
+
+
+@pytest.mark.parametrize("x", [9.9e-4, -9.9e-4, 5e-4, -3e-4, 1e-6])
+def test_series_branches_match_the_functions(x: float) -> None:
+    """Below |x| = 1e-3 the helpers use truncated series. Reference: the function itself in 50-digit
+    decimal arithmetic. Tolerance: the first dropped term (x⁴/5 for ln(1+x)/x, x⁴/6 for φ, x⁴/120
+    and x⁴/720 for the exponential ones) plus a few ulps; a wrong cubic coefficient is ≥ 10× that."""
+    getcontext().prec = 50
+    xd = Decimal(x)
+    ln1p = _ln1p_decimal(x)
+    x4 = x**4
+    assert trajectory._log1p_over_x(x) == pytest.approx(float(ln1p / xd), rel=0.25 * x4 + 4e-16)
+    assert trajectory._phi(x) == pytest.approx(float((ln1p - xd) / (xd * xd)), rel=0.4 * x4 + 4e-16)
+    e = (-xd).exp()
+    xs = np.array([x])
+    assert float(trajectory._one_minus_exp_over_x(xs)[0]) == pytest.approx(float((1 - e) / xd),
+                                                                          rel=x4 / 100 + 4e-16)
+    assert float(trajectory._psi(xs)[0]) == pytest.approx(float((xd - 1 + e) / (xd * xd)), rel=x4 / 300 + 4e-16)
+
+
+def _remark1_root(a: float, b1: float, b2: float, d: float) -> float:
+    """v_s of Remark 1 by bisection in 50-digit decimals: b₁ln(1 − av/b₁) + b₂ln(1 + av/b₂) = −a²D."""
+    getcontext().prec = 50
+    A, B1, B2, D = Decimal(a), Decimal(b1), Decimal(b2), Decimal(d)
+    lo, hi = Decimal(0), B1 / A
+    for _ in range(170):
+        mid = (lo + hi) / 2
+        g = B1 * (1 - A * mid / B1).ln() + B2 * (1 + A * mid / B2).ln() + A * A * D
+        lo, hi = (mid, hi) if g > 0 else (lo, mid)
+    return float((lo + hi) / 2)
+
+
+@pytest.mark.parametrize(("a", "b", "fc", "d"),
+                         [(10.0, 5.0, 0.1, 1e-6), (10.0, 5.0, 0.3, 0.1), (50.0, 2.0, 0.05, 2e-5)])
+def test_switching_velocity_with_friction_to_rounding(a: float, b: float, fc: float, d: float) -> None:
+    """The Remark 1 root is solved to a few ulps, also for a short move (v_s ≈ 2 mm/s): an absolute
+    tolerance of the root finder (its default 2e-12 m/s) would leave 1e-9 of it."""
+    traj = plan(a, b, d, coulomb=fc)
+    assert traj.v_s == pytest.approx(_remark1_root(a, b * (1 - fc), b * (1 + fc), d), rel=1e-13)
+
+
+def test_a_long_move_cruises_at_the_velocity_limit() -> None:
+    """a²D/b₁ ≫ 1: v_s is the velocity limit b₁/a to rounding, and then (Remark 1)
+    t_s = (a²D + b₂ln(1 + b₁/b₂))/(a·b₁), t_f − t_s = ln(1 + b₁/b₂)/a."""
+    a, b, fc, d = 100.0, 5.0, 0.1, 1.0
+    b1, b2 = b * (1 - fc), b * (1 + fc)
+    traj = plan(a, b, -d, start=0.2, coulomb=fc)
+    assert traj.v_s == pytest.approx(-b1 / a, rel=1e-15)
+    assert traj.t_s == pytest.approx((a * a * d + b2 * math.log1p(b1 / b2)) / (a * b1), rel=1e-13)
+    assert traj.t_f - traj.t_s == pytest.approx(math.log1p(b1 / b2) / a, rel=1e-9)
+    y, v, _ = traj.sample([traj.t_s / 2, traj.t_f])  # a·t = 1100 at t_s/2: at the limit to rounding
+    assert float(v[0]) == pytest.approx(-b1 / a, rel=1e-12) and float(y[1]) == 0.2 - d
+
+
+def test_sample_accepts_integer_times() -> None:
+    traj = plan(10.0, 5.0, 0.1, start=0.3)
+    y, v, acc = traj.sample([0, 1])
+    assert list(y) == [0.3, pytest.approx(0.4, abs=1e-15)] and list(v) == [0.0, 0.0] and list(acc) == [0.0, 0.0]
+    assert float(traj.sample(1)[0]) == pytest.approx(0.4, abs=1e-15)
+
+
+def test_the_switching_instants_belong_to_the_phase_they_start() -> None:
+    """Right-continuous at t_s and t_f (the input over [t, t + T) is the one that starts at t), and at
+    rest at the start instant itself: sample(0) = (y₀, 0, 0), nominal_input(0) = ±1."""
+    a, b, fc = 10.0, 5.0, 0.1
+    traj = plan(a, b, -0.1, start=0.05, coulomb=fc)
+    y, v, acc = traj.sample([0.0, traj.t_s, traj.t_f])
+    assert (float(y[0]), float(v[0]), float(acc[0])) == (0.05, 0.0, 0.0)
+    vs = abs(traj.v_s)
+    assert float(acc[1]) == pytest.approx(a * vs + b * (1 + fc), rel=1e-12)  # decelerating a move down
+    assert (float(y[2]), float(v[2]), float(acc[2])) == (pytest.approx(-0.05, abs=1e-15), 0.0, 0.0)
+    assert list(traj.nominal_input([0.0, traj.t_s, traj.t_f])) == [-1.0, 1.0, 0.0]
+
+
+def test_to_dict_is_the_plan() -> None:
+    traj = plan(10.0, 5.0, 0.1, start=0.02, coulomb=0.1)
+    assert traj.to_dict() == {"t_s": traj.t_s, "t_f": traj.t_f, "v_s": traj.v_s, "distance": 0.1, "start": 0.02,
+                              "a": 10.0, "b": 5.0, "coulomb": 0.1}
+    zero = plan(10.0, 5.0, 0.0, start=0.3)
+    assert zero.to_dict() == {"t_s": 0.0, "t_f": 0.0, "v_s": 0.0, "distance": 0.0, "start": 0.3, "a": 10.0, "b": 5.0,
+                              "coulomb": 0.0}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"a": -1.0, "b": 5.0, "distance": 0.1}, r"^a must be >= 0 \(a = c/H, viscous damping\), got -1.0$"),
+        ({"a": 10.0, "b": 0.0, "distance": 0.1}, r"^b must be > 0 \(b = 1/H\), got 0.0$"),
+        ({"a": 10.0, "b": 5.0, "distance": 0.1, "coulomb": 1.0},
+         r"^coulomb must be in \[0, 1\) \(friction below the input limit\), got 1.0$"),
+        ({"a": math.inf, "b": 5.0, "distance": 0.1}, r"^a must be a finite number, got inf$"),
+        ({"a": 10.0, "b": math.nan, "distance": 0.1}, r"^b must be a finite number, got nan$"),
+        ({"a": 10.0, "b": 5.0, "distance": math.nan}, r"^distance must be a finite number, got nan$"),
+        ({"a": 10.0, "b": 5.0, "distance": 0.1, "start": -math.inf}, r"^start must be a finite number, got -inf$"),
+        ({"a": 10.0, "b": 5.0, "distance": 0.1, "coulomb": math.nan}, r"^coulomb must be a finite number, got nan$"),
+    ],
+)
+def test_bad_plants_name_the_parameter(kwargs: dict[str, float], message: str) -> None:
+    with pytest.raises(TrajectoryError, match=message):
+        plan(**kwargs)
