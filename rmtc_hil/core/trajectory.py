@@ -29,7 +29,10 @@ from rmtc_hil.errors import TrajectoryError
 
 FloatArray = NDArray[np.float64]
 
-_SERIES_X = 1e-3  # below this |x| the series are used (their truncation error is < 1e-16 relative)
+# below this |x| the series are used: their truncation error is at most 3.4e-13 relative (φ's dropped
+# x⁴/6 at |x| = 1e-3; 2e-13 for ln(1 + x)/x, < 1e-14 for the exponential ones), about what the exact
+# forms lose to cancellation there
+_SERIES_X = 1e-3
 
 
 def _log1p_over_x(x: float) -> float:
