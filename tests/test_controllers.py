@@ -12,16 +12,22 @@ from rmtc_hil.core.controllers import (
     ControllerKind,
     ErrorRateMode,
     NominalModel,
+    PerturbationCompensator,
+    PtosController,
     PtosParams,
     ReferenceSample,
+    TrackingController,
     make_controller,
+    make_predictor,
     ptos_continuous_set,
     ptos_h1,
     ptos_h2,
     q_text,
+    velocity_filter_lag_s,
 )
 from rmtc_hil.core.filters import FirstOrderFilter, SecondOrderFilter, VelocityFilter
 from rmtc_hil.core.plant import MassDamperPlant, StageParams, zoh_model
+from rmtc_hil.core.timing import DriveTiming
 
 T = 1e-3
 
@@ -253,3 +259,352 @@ def test_input_delay_observer_uses_the_applied_input() -> None:
         pending = o.u_v
     assert o.psi_hat_v == pytest.approx(p, abs=1e-10)
     assert abs(plant.position_m) < 1e-11
+
+
+# ------------------------------------------------------------------ an independent implementation
+# (what tools/mutation.sh found unchecked: the laws were checked by their properties, not step by
+# step. The reference below is written from the module docstring's equations, with the ZOH model in
+# closed form; docs/testing.md, "Mutation score")
+
+
+def _zoh_closed_form(a: float, b: float, period: float) -> tuple[float, float, float, float]:
+    """(a12, a22, b1, b2) of x(k+1) = A·x(k) + B·u(k) for ÿ + aẏ = b·u."""
+    e = math.exp(-a * period)
+    a12 = (1.0 - e) / a
+    return a12, e, b * (period - a12) / a, b * a12
+
+
+class _RefTracking:
+    """pd, pd-po, rmtc, rmtc-ff with Q of order 1 and a whole-period delay of ``delay`` samples in
+    the observers (the delay-unaware law)."""
+
+    def __init__(self, kind: ControllerKind, g: ControllerGains, a: float, b: float, delay: int, y0: float) -> None:
+        self.kind, self.g, self.delay = kind, g, delay
+        a12, a22, b1, b2 = _zoh_closed_form(a, b, T)
+        nb = b1 * b1 + b2 * b2
+        self.m = (a12, a22, b1 / nb, b2 / nb)
+        self.y_prev, self.v = y0, 0.0  # filter (39) of the measurement, reset at rest at y0
+        self.e_prev, self.edot = 0.0, 0.0  # filter (39) of the error, reset at 0
+        self.r_prev, self.r_v = y0, 0.0  # filter (39) of the reference (rmtc-ff's aided observer)
+        self.q_b = self.q_f = self.psi_f_prev = 0.0
+        self.x1p, self.x2p, self.xd1p, self.xd2p = y0, 0.0, y0, 0.0
+        self.hist = [0.0] * (delay + 1)  # hist[i]: the command computed i + 1 steps ago
+
+    def _eq(self, x1: float, x2: float, x1p: float, x2p: float) -> float:
+        a12, a22, bp1, bp2 = self.m
+        return bp1 * (x1 - x1p - a12 * x2p) + bp2 * (x2 - a22 * x2p)
+
+    def step(self, y: float, ry: float, rv: float, ry1: float, rv1: float, extra: float) -> dict[str, float]:
+        g, w, kind = self.g, self.g.velocity_filter_w, self.kind
+        self.v = w * self.v + (1 - w) * (y - self.y_prev) / T
+        self.y_prev = y
+        e = ry - y
+        if g.error_rate is ErrorRateMode.FILTERED_DIFFERENCE:
+            self.edot = w * self.edot + (1 - w) * (e - self.e_prev) / T
+            self.e_prev = e
+            edot = self.edot
+        else:
+            edot = rv - self.v
+        mu = g.k_p * e + g.k_d * edot
+        u = mu + extra
+        u_ff = psi = 0.0
+        if kind is ControllerKind.RMTC_FF:
+            u_ff = self._eq(ry1, rv1, ry, rv)
+            u += u_ff
+        if kind is not ControllerKind.PD:
+            x2 = self.v
+            if kind is ControllerKind.RMTC_FF and g.ff_reference_aided_observer:
+                self.r_v = w * self.r_v + (1 - w) * (ry - self.r_prev) / T
+                self.r_prev = ry
+                x2 = self.v + (rv - self.r_v)
+            u_prev = self.hist[self.delay]
+            self.q_b = g.q_pole * self.q_b + g.q_gain * (self._eq(y, x2, self.x1p, self.x2p) - u_prev)
+            psi = self.q_b
+            if kind is ControllerKind.RMTC or (kind is ControllerKind.RMTC_FF and g.ff_keeps_rpc_feedforward):
+                self.q_f = g.q_pole * self.q_f + g.q_gain * (self._eq(ry, rv, self.xd1p, self.xd2p) - u_prev)
+                psi += self.q_f - self.psi_f_prev
+                self.psi_f_prev = self.q_f
+            self.x1p, self.x2p, self.xd1p, self.xd2p = y, x2, ry, rv
+            u -= psi
+        u_sat = min(max(u, -g.u_max_v), g.u_max_v)
+        self.hist = [u_sat, *self.hist[:-1]]
+        return {"u_v": u_sat, "u_feedback_v": mu, "psi_hat_v": psi, "u_ff_v": u_ff, "u_nmc_v": extra, "error_m": e,
+                "error_rate_mps": edot, "velocity_mps": self.v}
+
+
+_OUT_FIELDS = ("u_v", "u_feedback_v", "psi_hat_v", "u_ff_v", "u_nmc_v", "error_m", "error_rate_mps", "velocity_mps")
+#: absolute tolerances: rounding of sums whose terms are ~1 V, ~1e-4 m, ~0.1 m/s (1e-12 of each)
+_OUT_ABS = {"u_v": 1e-12, "u_feedback_v": 1e-12, "psi_hat_v": 1e-12, "u_ff_v": 1e-12, "u_nmc_v": 0.0, "error_m": 1e-16,
+            "error_rate_mps": 1e-13, "velocity_mps": 1e-13}
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+@pytest.mark.parametrize("rate", list(ErrorRateMode))
+@pytest.mark.parametrize(
+    ("kind", "extra_gains"),
+    [(ControllerKind.PD, {}), (ControllerKind.PD_PO, {}), (ControllerKind.RMTC, {}), (ControllerKind.RMTC_FF, {}),
+     (ControllerKind.RMTC_FF, {"ff_keeps_rpc_feedforward": True, "ff_reference_aided_observer": False})],
+)
+def test_tracking_laws_step_by_step(kind: ControllerKind, extra_gains: dict[str, bool], rate: ErrorRateMode,
+                                    delay: int) -> None:
+    """Every output of every step equals the independent implementation (to 1e-12 of the terms' scale:
+    rounding of the same sums in a different order), through saturation, an extra input and a reset away from
+    0; the commands recorded as sent (``record_sent``) are the ones the observers use."""
+    a, b, y0 = 8.0, 4.0, 0.02
+    g = ControllerGains(k_p=3000.0, k_d=60.0, u_max_v=1.1, q_gain=0.2, q_pole=0.8, velocity_filter_w=0.4,
+                        error_rate=rate, delay_compensation=False, **extra_gains)
+    ctrl = TrackingController(kind, NominalModel.of(a, b, T), g, input_delay_samples=delay)
+    assert ctrl.predictor is None and ctrl.kind is kind and ctrl.timing.input_delay_samples == delay
+    ctrl.reset(y0)
+    ref_law = _RefTracking(kind, g, a, b, delay, y0)
+    rng = np.random.default_rng(11)
+    ref = ReferenceSample()
+    saturated = 0
+    for k in range(60):
+        y = y0 + 1e-4 * math.sin(0.3 * k) + float(rng.normal(0.0, 2e-5))
+        ry, rv = y0 + 2e-4 * math.sin(0.2 * k), 0.04 * math.cos(0.2 * k)
+        ry1, rv1 = y0 + 2e-4 * math.sin(0.2 * (k + 1)), 0.04 * math.cos(0.2 * (k + 1))
+        extra = float(rng.normal(0.0, 0.3))
+        o = ctrl.step(k, y, ref.set(ry, rv, 0.0, ry1, rv1), extra)
+        want = ref_law.step(y, ry, rv, ry1, rv1, extra)
+        for name in _OUT_FIELDS:
+            assert getattr(o, name) == pytest.approx(want[name], rel=1e-12, abs=_OUT_ABS[name]), (k, name)
+        saturated += abs(o.u_v) == g.u_max_v
+        if k % 7 == 3 and kind is not ControllerKind.PD:  # the supervisor sent something else
+            sent = 0.5 * o.u_v
+            ctrl.record_sent(sent)
+            ref_law.hist[0] = sent
+    assert 0 < saturated < 60
+
+
+def test_a_new_tracking_controller_starts_at_rest_at_zero() -> None:
+    """Without reset: at rest at 0, no delay (the defaults of TrackingController and the compensator)."""
+    g = ControllerGains(delay_compensation=False)
+    ctrl = TrackingController(ControllerKind.RMTC, NominalModel.of(10.0, 5.0, T), g)
+    assert ctrl.timing.input_delay_samples == 0
+    ref_law = _RefTracking(ControllerKind.RMTC, g, 10.0, 5.0, 0, 0.0)
+    for k, y in enumerate((1e-5, 3e-5, 2e-5)):
+        o = ctrl.step(k, y, ReferenceSample(1e-4, 0.01, 0.0, 1.1e-4, 0.01))
+        want = ref_law.step(y, 1e-4, 0.01, 1.1e-4, 0.01, 0.0)
+        for n in _OUT_FIELDS:
+            assert getattr(o, n) == pytest.approx(want[n], rel=1e-12, abs=_OUT_ABS[n]), (k, n)
+    comp = PerturbationCompensator(NominalModel.of(10.0, 5.0, T), 0.15, 0.85, feedforward=False)
+    assert comp.delay == 0 and isinstance(comp.q_b, FirstOrderFilter) and comp.value == 0.0
+    psi = comp.estimate(1e-6, 0.0, 0.0, 0.0)  # from rest at 0: B⁺(x − A·0) − 0, through Q
+    m = NominalModel.of(10.0, 5.0, T)
+    assert psi == comp.value == pytest.approx(0.15 * m.bp1 * 1e-6, rel=1e-12)
+
+
+def test_reference_sample_defaults_and_shifts() -> None:
+    r = ReferenceSample()
+    assert [getattr(r, n) for n in ReferenceSample.__slots__] == [0.0] * len(ReferenceSample.__slots__)
+    r.set(1.0, 2.0, 3.0, 4.0, 5.0)
+    assert (r.y_lead, r.v_lead, r.y_lead_next, r.v_lead_next, r.y_obs, r.v_obs, r.a) == (1.0, 2.0, 4.0, 5.0, 1.0, 2.0,
+                                                                                         3.0)
+    r.set_shifted(6.0, 7.0, 8.0, 9.0, 10.0, 11.0)
+    assert (r.y, r.v, r.y_next, r.v_next) == (1.0, 2.0, 4.0, 5.0)
+    assert (r.y_lead, r.v_lead, r.y_lead_next, r.v_lead_next, r.y_obs, r.v_obs) == (6.0, 7.0, 8.0, 9.0, 10.0, 11.0)
+
+
+def test_velocity_filter_lag_is_that_of_filter_39() -> None:
+    """On a parabola y = t², (39) settles to ẏ(t − lag) exactly: the backward difference lags by T/2,
+    the pole by T·w/(1 − w)."""
+    for w in (0.0, 0.3, 0.6):
+        f = VelocityFilter(T, w)
+        f.reset(0.0, 0.0)
+        for k in range(1, 400):
+            v = f.step((k * T) ** 2)
+        assert v == pytest.approx(2.0 * (399 * T - velocity_filter_lag_s(T, w)), rel=1e-9)
+        assert velocity_filter_lag_s(T, w) == pytest.approx(T * (0.5 + w / (1.0 - w)), rel=1e-15)
+
+
+def test_make_predictor_and_make_controller_pass_their_arguments() -> None:
+    m = NominalModel.of(10.0, 5.0, T)
+    tm = DriveTiming(input_delay_samples=1)
+    assert make_predictor(m, tm, False) is None and make_predictor(m, DriveTiming(), True) is None
+    p = make_predictor(m, tm, True)
+    assert p is not None and (p._a, p._b, p.velocity_lag_s) == (10.0, 5.0, velocity_filter_lag_s(T, 0.3))
+    p6 = make_predictor(m, tm, True, 0.6)
+    assert p6 is not None and p6.velocity_lag_s == velocity_filter_lag_s(T, 0.6)
+    c = make_controller(ControllerKind.RMTC, a=10.0, b=5.0, period_s=T, timing=tm)
+    assert isinstance(c, TrackingController) and c.timing is tm and c.predictor is not None
+    assert c.predictor.velocity_lag_s == velocity_filter_lag_s(T, 0.3)
+    c2 = make_controller(ControllerKind.PD_PO, a=10.0, b=5.0, period_s=T, input_delay_samples=2,
+                         gains=ControllerGains(velocity_filter_w=0.5))
+    assert c2.timing.input_delay_samples == 2 and c2.predictor is not None
+    assert c2.predictor.velocity_lag_s == velocity_filter_lag_s(T, 0.5)
+    pp = PtosParams(y_l_m=2e-4)
+    assert make_controller(ControllerKind.PTOS, a=10.0, b=5.0, period_s=T, ptos=pp).params is pp
+    assert (m.b1, m.b2) == pytest.approx(_zoh_closed_form(10.0, 5.0, T)[2:], rel=1e-12)
+
+
+def test_record_sent_reaches_the_predictor() -> None:
+    """With a delaying timing the sent command goes to the predictor's history: recording the command
+    the law computed changes nothing, recording another changes the next step."""
+    def run(scale: float | None) -> list[float]:
+        c = make_controller(ControllerKind.RMTC, a=10.0, b=5.0, period_s=T, timing=DriveTiming(input_delay_samples=1))
+        c.reset(0.0)
+        out = []
+        for k in range(20):
+            o = c.step(k, 1e-5 * k, ReferenceSample(2e-5 * k, 0.02, 0.0, 2e-5 * (k + 1), 0.02))
+            out.append(o.u_v)
+            if scale is not None:
+                c.record_sent(o.u_v * scale)
+        return out
+    assert run(None) == run(1.0)
+    assert run(0.5)[2:] != pytest.approx(run(1.0)[2:], rel=1e-6)
+
+
+def test_predicted_law_reports_its_parts() -> None:
+    """The delay-aware law: u = clip(μ + u_ff − ψ̂ + extra) with μ = K_P·e + K_D·ė, every part reported."""
+    g = ControllerGains()
+    for kind in (ControllerKind.RMTC, ControllerKind.RMTC_FF, ControllerKind.PD):
+        c = make_controller(kind, a=10.0, b=5.0, period_s=T, timing=DriveTiming(input_delay_samples=1), gains=g)
+        c.reset(0.0)
+        for k in range(30):
+            o = c.step(k, 1e-5 * k, ReferenceSample(2e-5 * k, 0.02, 0.0, 2e-5 * (k + 1), 0.02), 0.01 * (k % 3))
+            assert o.u_feedback_v == pytest.approx(g.k_p * o.error_m + g.k_d * o.error_rate_mps, rel=1e-12)
+            total = o.u_feedback_v + o.u_ff_v - o.psi_hat_v + o.u_nmc_v
+            assert o.u_nmc_v == 0.01 * (k % 3) and o.u_v == pytest.approx(min(max(total, -1.3), 1.3), rel=1e-12)
+            assert o.velocity_mps == pytest.approx(c.velocity.value, rel=1e-15)
+            if kind is ControllerKind.RMTC_FF:
+                m = c.model  # type: ignore[union-attr]
+                assert o.u_ff_v == pytest.approx(m.equivalent_input(2e-5 * (k + 1), 0.02, 2e-5 * k, 0.02), rel=1e-9)
+
+
+@pytest.mark.parametrize("kind", [ControllerKind.PTOS, ControllerKind.PTOS_CONTINUOUS])
+def test_ptos_step_by_step(kind: ControllerKind) -> None:
+    """PTOS (35)–(36) against the equations: h* = h1 where |e| > y_l (with sgn(0) = 0), h2 inside,
+    u = clip(−u_scale·sat(h*/Φ) + extra, ±u_max); every output; both branches, both saturations."""
+    a, b, target, y0 = 8.0, 4.0, 1.5e-3, 0.0
+    p = PtosParams(y_l_m=2e-4, phi_m=4e-4, k1_s=0.03, u_scale_v=1.1, u_max_v=1.25, velocity_filter_w=0.2)
+    ctrl = PtosController(kind, a, b, T, p)
+    assert ctrl.kind is kind and ctrl.params is p
+    ctrl.reset(y0, target)
+    rng = np.random.default_rng(5)
+    y_prev, v = y0, 0.0
+    seen = set()
+    for k in range(120):
+        y = target - 1.5e-3 * math.cos(0.05 * k) * math.exp(-0.02 * k) if k else y0
+        extra = float(rng.normal(0.0, 0.2))
+        o = ctrl.step(k, y, None, extra)
+        v = 0.2 * v + 0.8 * (y - y_prev) / T
+        y_prev = y
+        e = target - y
+        if abs(e) > p.y_l_m:
+            s = (v > 0) - (v < 0)
+            h = -e - s * ((b / a**2) * math.log1p(a * abs(v) / b) - p.phi_m) + v / a
+        else:
+            h = -e + p.k1_s * v
+        u_fb = -p.u_scale_v * min(max(h / p.phi_m, -1.0), 1.0)
+        u = min(max(u_fb + extra, -p.u_max_v), p.u_max_v)
+        assert (o.u_v, o.u_feedback_v, o.u_nmc_v, o.error_m, o.error_rate_mps, o.velocity_mps) == pytest.approx(
+            (u, u_fb, extra, e, -v, v), rel=1e-9, abs=1e-15), k
+        seen.add(("curve" if abs(e) > p.y_l_m else "linear", abs(u_fb) == p.u_scale_v, abs(u) == p.u_max_v))
+    assert {s[0] for s in seen} == {"curve", "linear"} and {s[1] for s in seen} == {True, False}
+    assert {s[2] for s in seen} == {True, False}
+
+
+def test_ptos_defaults_reset_and_parameter_sets() -> None:
+    a, b = 10.0, 5.0
+    assert PtosController(ControllerKind.PTOS, a, b, T).params == PtosParams()
+    assert PtosController(ControllerKind.PTOS_CONTINUOUS, a, b, T).params == PtosParams.continuous(a, b)
+    c = PtosParams.continuous(a, b)
+    assert c.y_l_m == 1e-4 and (c.phi_m, c.k1_s) == pytest.approx(ptos_continuous_set(a, b, 1e-4)[2:0:-1], rel=1e-15)
+    c2 = PtosParams.continuous(a, b, 2e-4, u_max_v=1.0)
+    assert c2.y_l_m == 2e-4 and c2.u_max_v == 1.0 and c2.phi_m == ptos_continuous_set(a, b, 2e-4)[2]
+    ctrl = PtosController(ControllerKind.PTOS, a, b, T)  # no reset: at rest at 0, target 0
+    o = ctrl.step(0, 0.0)
+    assert (ctrl.target, o.u_v, o.velocity_mps) == (0.0, 0.0, 0.0)
+    ctrl.reset(0.01)  # no target: the position itself
+    assert ctrl.target == 0.01 and ctrl.step(0, 0.01).u_v == 0.0
+    ctrl.reset(0.01, 0.02)
+    assert ctrl.target == 0.02
+    # at rest 0.1 mm short of a target inside y_l: h2 = −e, u = −u_scale·sat(−e/Φ) = +0.2 (Φ 0.5 mm)
+    ctrl.reset(0.0, 0.0001)
+    assert ctrl.step(0, 0.0).u_v == pytest.approx(0.2, rel=1e-12)
+
+
+@pytest.mark.parametrize("x2", [-0.3, 0.0, 0.2])
+def test_ptos_h1_sign_of_the_velocity(x2: float) -> None:
+    a, b, phi, e = 10.0, 5.0, 5e-4, 2e-3
+    s = 0.0 if x2 == 0.0 else math.copysign(1.0, x2)
+    want = -e - s * ((b / a**2) * math.log1p(a * abs(x2) / b) - phi) + x2 / a
+    assert ptos_h1(e, x2, a, b, phi) == pytest.approx(want, rel=1e-14)
+
+
+def test_ptos_continuous_set_for_a_slow_plant() -> None:
+    """x = a·v_l/b below 1e-3 (the series branch of Φ): Φ = y_l − [v_l/a − (b/a²)ln(1 + a·v_l/b)] in
+    50-digit decimals; the series' first dropped term (x⁵/5 of a bracket ~x²/2) is ~1e-11 of it."""
+    from decimal import Decimal, getcontext
+
+    getcontext().prec = 50
+    a, b, y_l = 0.05, 5.0, 1e-4
+    v_l, k1, phi = ptos_continuous_set(a, b, y_l)
+    A, B, V = Decimal(a), Decimal(b), Decimal(v_l)
+    bracket = V / A - B / (A * A) * (1 + A * V / B).ln()
+    assert a * v_l / b < 1e-3
+    assert phi == pytest.approx(float(Decimal(y_l) - bracket), rel=1e-12)
+    assert k1 == pytest.approx(v_l / (b + a * v_l), rel=1e-15) and v_l * v_l - a * y_l * v_l - b * y_l == pytest.approx(
+        0.0, abs=1e-18)
+
+
+_BAD = [
+    (lambda: ControllerGains(k_p=math.nan), "k_p: must be a finite number, got nan"),
+    (lambda: ControllerGains(k_p=-1.0), "k_p: must be >= 0, got -1.0"),
+    (lambda: ControllerGains(k_d=-1.0), "k_d: must be >= 0, got -1.0"),
+    (lambda: ControllerGains(u_max_v=0.0), "u_max_v: must be > 0, got 0.0"),
+    (lambda: ControllerGains(q_gain=0.0), "q_gain: must be > 0, got 0.0"),
+    (lambda: ControllerGains(q_pole=1.0), "q_pole: must be in [0, 1), got 1.0"),
+    (lambda: ControllerGains(velocity_filter_w=1.0), "velocity_filter_w: must be in [0, 1), got 1.0"),
+    (lambda: ControllerGains(velocity_filter_w=1.5), "velocity_filter_w: must be in [0, 1), got 1.5"),
+    (lambda: ControllerGains(error_rate="x"), "error_rate: must be an ErrorRateMode"),  # type: ignore[arg-type]
+    (lambda: ControllerGains(q_order=3), "q_order: must be 1 or 2, got 3"),
+    (lambda: PtosParams(y_l_m=math.inf), "y_l_m: must be a finite number, got inf"),
+    (lambda: PtosParams(y_l_m=0.0), "y_l_m: must be > 0, got 0.0"),
+    (lambda: PtosParams(phi_m=0.0), "phi_m: must be > 0, got 0.0"),
+    (lambda: PtosParams(k1_s=-1.0), "k1_s: must be >= 0, got -1.0"),
+    (lambda: PtosParams(u_scale_v=0.0), "u_scale_v: must be > 0, got 0.0"),
+    (lambda: PtosParams(u_max_v=0.0), "u_max_v: must be > 0, got 0.0"),
+    (lambda: PtosParams(velocity_filter_w=1.0), "velocity_filter_w: must be in [0, 1), got 1.0"),
+    (lambda: PtosParams(velocity_filter_w=1.5), "velocity_filter_w: must be in [0, 1), got 1.5"),
+    (lambda: ptos_continuous_set(-1.0, 5.0, 1e-4), "a: must be > 0, got -1.0"),
+    (lambda: ptos_continuous_set(math.inf, 5.0, 1e-4), "a: must be > 0, got inf"),
+    (lambda: ptos_continuous_set(0.0, 5.0, 1e-4), "a: must be > 0, got 0.0"),
+    (lambda: ptos_continuous_set(10.0, -1.0, 1e-4), "b: must be > 0, got -1.0"),
+    (lambda: ptos_continuous_set(10.0, math.inf, 1e-4), "b: must be > 0, got inf"),
+    (lambda: ptos_continuous_set(10.0, 0.0, 1e-4), "b: must be > 0, got 0.0"),
+    (lambda: ptos_continuous_set(10.0, 5.0, -1.0), "y_l_m: must be > 0, got -1.0"),
+    (lambda: ptos_continuous_set(10.0, 5.0, math.inf), "y_l_m: must be > 0, got inf"),
+    (lambda: ptos_continuous_set(10.0, 5.0, 0.0), "y_l_m: must be > 0, got 0.0"),
+    (lambda: NominalModel.of(10.0, 5.0, 0.0), "period_s: must be > 0, got 0.0"),
+    (lambda: NominalModel.of(10.0, 5.0, -1e-3), "period_s: must be > 0, got -0.001"),
+    (lambda: NominalModel.of(10.0, 5.0, math.inf), "period_s: must be > 0, got inf"),
+    (lambda: TrackingController(ControllerKind.PTOS, NominalModel.of(10.0, 5.0, T)),
+     "kind: ptos is not a tracking law; use PtosController"),
+    (lambda: TrackingController(ControllerKind.PD, NominalModel.of(10.0, 5.0, T), input_delay_samples=-1),
+     "input_delay_samples: must be >= 0, got -1"),
+    (lambda: PtosController(ControllerKind.RMTC, 10.0, 5.0, T), "kind: rmtc is not a PTOS law"),
+    (lambda: PtosController(ControllerKind.PTOS, -1.0, 5.0, T), "a: must be > 0, got -1.0"),
+    (lambda: PtosController(ControllerKind.PTOS, math.inf, 5.0, T), "a: must be > 0, got inf"),
+    (lambda: PtosController(ControllerKind.PTOS, 0.0, 5.0, T), "a: must be > 0, got 0.0"),
+    (lambda: PtosController(ControllerKind.PTOS, 10.0, -1.0, T), "b: must be > 0, got -1.0"),
+    (lambda: PtosController(ControllerKind.PTOS, 10.0, math.inf, T), "b: must be > 0, got inf"),
+    (lambda: PtosController(ControllerKind.PTOS, 10.0, 0.0, T), "b: must be > 0, got 0.0"),
+]
+
+
+@pytest.mark.parametrize(("make", "message"), _BAD, ids=[m for _, m in _BAD])
+def test_invalid_parameters_are_named(make: object, message: str) -> None:
+    with pytest.raises(ValueError) as info:
+        make()  # type: ignore[operator]
+    assert str(info.value) == message
+
+
+def test_boundary_parameters_are_accepted() -> None:
+    """The closed ends of the ranges (and values below 1, which a wrong constant would reject)."""
+    ControllerGains(k_p=0.0, k_d=0.0, q_pole=0.0, velocity_filter_w=0.0)
+    ControllerGains(k_p=0.5, k_d=0.5, u_max_v=0.5, q_gain=0.5)
+    PtosParams(k1_s=0.0, velocity_filter_w=0.0, u_max_v=0.5)
+    ptos_continuous_set(0.5, 0.5, 1e-4)
+    PtosController(ControllerKind.PTOS, 0.5, 0.5, T)
