@@ -421,9 +421,10 @@ def test_clear_forgets_the_fault_and_the_gap_before_it() -> None:
 
 
 def test_a_frame_exactly_frame_max_age_old_is_fresh() -> None:
-    _, h = _enabled()  # frame_max_age_s 2 ms
+    sup, h = _enabled()  # frame_max_age_s 2 ms
     sts, _ = h.cycle(age_ns=2_000_000)
     assert sts == [FrameStatus.FRESH, FrameStatus.FRESH]
+    assert sup.status()["holding"] is False and sup.recovered is False  # booleans (ctl status JSON), not None
     sts, _ = h.cycle(age_ns=2_000_001)
     assert sts == [FrameStatus.HOLD, FrameStatus.HOLD]
 
