@@ -392,7 +392,7 @@ def test_a_new_tracking_controller_starts_at_rest_at_zero() -> None:
     assert comp.delay == 0 and isinstance(comp.q_b, FirstOrderFilter) and comp.value == 0.0
     psi = comp.estimate(1e-6, 0.0, 0.0, 0.0)  # from rest at 0: B⁺(x − A·0) − 0, through Q
     m = NominalModel.of(10.0, 5.0, T)
-    assert psi == comp.value == pytest.approx(0.15 * m.bp1 * 1e-6, rel=1e-12)
+    assert psi == comp.value == pytest.approx(0.15 * m.bp1 * 1e-6, rel=1e-12, abs=0.0)
 
 
 def test_reference_sample_defaults_and_shifts() -> None:
@@ -414,8 +414,8 @@ def test_velocity_filter_lag_is_that_of_filter_39() -> None:
         f.reset(0.0, 0.0)
         for k in range(1, 400):
             v = f.step((k * T) ** 2)
-        assert v == pytest.approx(2.0 * (399 * T - velocity_filter_lag_s(T, w)), rel=1e-9)
-        assert velocity_filter_lag_s(T, w) == pytest.approx(T * (0.5 + w / (1.0 - w)), rel=1e-15)
+        assert v == pytest.approx(2.0 * (399 * T - velocity_filter_lag_s(T, w)), rel=1e-9, abs=0.0)
+        assert velocity_filter_lag_s(T, w) == pytest.approx(T * (0.5 + w / (1.0 - w)), rel=1e-15, abs=0.0)
 
 
 def test_make_predictor_and_make_controller_pass_their_arguments() -> None:
@@ -435,7 +435,7 @@ def test_make_predictor_and_make_controller_pass_their_arguments() -> None:
     assert c2.predictor.velocity_lag_s == velocity_filter_lag_s(T, 0.5)
     pp = PtosParams(y_l_m=2e-4)
     assert make_controller(ControllerKind.PTOS, a=10.0, b=5.0, period_s=T, ptos=pp).params is pp
-    assert (m.b1, m.b2) == pytest.approx(_zoh_closed_form(10.0, 5.0, T)[2:], rel=1e-12)
+    assert (m.b1, m.b2) == pytest.approx(_zoh_closed_form(10.0, 5.0, T)[2:], rel=1e-9, abs=0.0)  # T − a12: cancellation
 
 
 def test_record_sent_reaches_the_predictor() -> None:
@@ -452,7 +452,7 @@ def test_record_sent_reaches_the_predictor() -> None:
                 c.record_sent(o.u_v * scale)
         return out
     assert run(None) == run(1.0)
-    assert run(0.5)[2:] != pytest.approx(run(1.0)[2:], rel=1e-6)
+    assert run(0.5)[2:] != pytest.approx(run(1.0)[2:], rel=1e-6, abs=0.0)
 
 
 def test_predicted_law_reports_its_parts() -> None:
@@ -463,13 +463,15 @@ def test_predicted_law_reports_its_parts() -> None:
         c.reset(0.0)
         for k in range(30):
             o = c.step(k, 1e-5 * k, ReferenceSample(2e-5 * k, 0.02, 0.0, 2e-5 * (k + 1), 0.02), 0.01 * (k % 3))
-            assert o.u_feedback_v == pytest.approx(g.k_p * o.error_m + g.k_d * o.error_rate_mps, rel=1e-12)
+            assert o.u_feedback_v == pytest.approx(g.k_p * o.error_m + g.k_d * o.error_rate_mps, rel=1e-12, abs=0.0)
             total = o.u_feedback_v + o.u_ff_v - o.psi_hat_v + o.u_nmc_v
-            assert o.u_nmc_v == 0.01 * (k % 3) and o.u_v == pytest.approx(min(max(total, -1.3), 1.3), rel=1e-12)
-            assert o.velocity_mps == pytest.approx(c.velocity.value, rel=1e-15)
+            assert o.u_nmc_v == 0.01 * (k % 3)
+            assert o.u_v == pytest.approx(min(max(total, -1.3), 1.3), rel=1e-12, abs=0.0)
+            assert o.velocity_mps == pytest.approx(c.velocity.value, rel=1e-15, abs=0.0)
             if kind is ControllerKind.RMTC_FF:
                 m = c.model  # type: ignore[union-attr]
-                assert o.u_ff_v == pytest.approx(m.equivalent_input(2e-5 * (k + 1), 0.02, 2e-5 * k, 0.02), rel=1e-9)
+                u_d = m.equivalent_input(2e-5 * (k + 1), 0.02, 2e-5 * k, 0.02)
+                assert o.u_ff_v == pytest.approx(u_d, rel=1e-9, abs=0.0)
 
 
 @pytest.mark.parametrize("kind", [ControllerKind.PTOS, ControllerKind.PTOS_CONTINUOUS])
@@ -510,7 +512,8 @@ def test_ptos_defaults_reset_and_parameter_sets() -> None:
     assert PtosController(ControllerKind.PTOS, a, b, T).params == PtosParams()
     assert PtosController(ControllerKind.PTOS_CONTINUOUS, a, b, T).params == PtosParams.continuous(a, b)
     c = PtosParams.continuous(a, b)
-    assert c.y_l_m == 1e-4 and (c.phi_m, c.k1_s) == pytest.approx(ptos_continuous_set(a, b, 1e-4)[2:0:-1], rel=1e-15)
+    assert c.y_l_m == 1e-4
+    assert (c.phi_m, c.k1_s) == pytest.approx(ptos_continuous_set(a, b, 1e-4)[2:0:-1], rel=1e-15, abs=0.0)
     c2 = PtosParams.continuous(a, b, 2e-4, u_max_v=1.0)
     assert c2.y_l_m == 2e-4 and c2.u_max_v == 1.0 and c2.phi_m == ptos_continuous_set(a, b, 2e-4)[2]
     ctrl = PtosController(ControllerKind.PTOS, a, b, T)  # no reset: at rest at 0, target 0
@@ -522,7 +525,7 @@ def test_ptos_defaults_reset_and_parameter_sets() -> None:
     assert ctrl.target == 0.02
     # at rest 0.1 mm short of a target inside y_l: h2 = −e, u = −u_scale·sat(−e/Φ) = +0.2 (Φ 0.5 mm)
     ctrl.reset(0.0, 0.0001)
-    assert ctrl.step(0, 0.0).u_v == pytest.approx(0.2, rel=1e-12)
+    assert ctrl.step(0, 0.0).u_v == pytest.approx(0.2, rel=1e-12, abs=0.0)
 
 
 @pytest.mark.parametrize("x2", [-0.3, 0.0, 0.2])
@@ -530,12 +533,12 @@ def test_ptos_h1_sign_of_the_velocity(x2: float) -> None:
     a, b, phi, e = 10.0, 5.0, 5e-4, 2e-3
     s = 0.0 if x2 == 0.0 else math.copysign(1.0, x2)
     want = -e - s * ((b / a**2) * math.log1p(a * abs(x2) / b) - phi) + x2 / a
-    assert ptos_h1(e, x2, a, b, phi) == pytest.approx(want, rel=1e-14)
+    assert ptos_h1(e, x2, a, b, phi) == pytest.approx(want, rel=1e-14, abs=0.0)
 
 
 def test_ptos_continuous_set_for_a_slow_plant() -> None:
     """x = a·v_l/b below 1e-3 (the series branch of Φ): Φ = y_l − [v_l/a − (b/a²)ln(1 + a·v_l/b)] in
-    50-digit decimals; the series' first dropped term (x⁵/5 of a bracket ~x²/2) is ~1e-11 of it."""
+    50-digit decimals; the series drops x⁵/5 of a bracket ~x²/2: 0.4·x³ = 4e-12 of it here."""
     from decimal import Decimal, getcontext
 
     getcontext().prec = 50
@@ -544,9 +547,9 @@ def test_ptos_continuous_set_for_a_slow_plant() -> None:
     A, B, V = Decimal(a), Decimal(b), Decimal(v_l)
     bracket = V / A - B / (A * A) * (1 + A * V / B).ln()
     assert a * v_l / b < 1e-3
-    assert phi == pytest.approx(float(Decimal(y_l) - bracket), rel=1e-12)
-    assert k1 == pytest.approx(v_l / (b + a * v_l), rel=1e-15) and v_l * v_l - a * y_l * v_l - b * y_l == pytest.approx(
-        0.0, abs=1e-18)
+    assert phi == pytest.approx(float(Decimal(y_l) - bracket), rel=2e-11, abs=0.0)  # 0.4·x³ = 4.4e-12 dropped
+    assert k1 == pytest.approx(v_l / (b + a * v_l), rel=1e-15, abs=0.0)
+    assert v_l * v_l - a * y_l * v_l - b * y_l == pytest.approx(0.0, abs=1e-18)
 
 
 _BAD = [

@@ -201,13 +201,14 @@ def test_series_branches_match_the_functions(x: float) -> None:
     xd = Decimal(x)
     ln1p = _ln1p_decimal(x)
     x4 = x**4
-    assert trajectory._log1p_over_x(x) == pytest.approx(float(ln1p / xd), rel=0.25 * x4 + 4e-16)
-    assert trajectory._phi(x) == pytest.approx(float((ln1p - xd) / (xd * xd)), rel=0.4 * x4 + 4e-16)
+    assert trajectory._log1p_over_x(x) == pytest.approx(float(ln1p / xd), rel=0.25 * x4 + 4e-16, abs=0.0)
+    assert trajectory._phi(x) == pytest.approx(float((ln1p - xd) / (xd * xd)), rel=0.4 * x4 + 4e-16, abs=0.0)
     e = (-xd).exp()
     xs = np.array([x])
     assert float(trajectory._one_minus_exp_over_x(xs)[0]) == pytest.approx(float((1 - e) / xd),
-                                                                          rel=x4 / 100 + 4e-16)
-    assert float(trajectory._psi(xs)[0]) == pytest.approx(float((xd - 1 + e) / (xd * xd)), rel=x4 / 300 + 4e-16)
+                                                                          rel=x4 / 100 + 4e-16, abs=0.0)
+    assert float(trajectory._psi(xs)[0]) == pytest.approx(float((xd - 1 + e) / (xd * xd)),
+                                                          rel=x4 / 300 + 4e-16, abs=0.0)
 
 
 def _remark1_root(a: float, b1: float, b2: float, d: float) -> float:
@@ -228,7 +229,7 @@ def test_switching_velocity_with_friction_to_rounding(a: float, b: float, fc: fl
     """The Remark 1 root is solved to a few ulps, also for a short move (v_s ≈ 2 mm/s): an absolute
     tolerance of the root finder (its default 2e-12 m/s) would leave 1e-9 of it."""
     traj = plan(a, b, d, coulomb=fc)
-    assert traj.v_s == pytest.approx(_remark1_root(a, b * (1 - fc), b * (1 + fc), d), rel=1e-13)
+    assert traj.v_s == pytest.approx(_remark1_root(a, b * (1 - fc), b * (1 + fc), d), rel=1e-13, abs=0.0)
 
 
 def test_a_long_move_cruises_at_the_velocity_limit() -> None:
@@ -237,11 +238,11 @@ def test_a_long_move_cruises_at_the_velocity_limit() -> None:
     a, b, fc, d = 100.0, 5.0, 0.1, 1.0
     b1, b2 = b * (1 - fc), b * (1 + fc)
     traj = plan(a, b, -d, start=0.2, coulomb=fc)
-    assert traj.v_s == pytest.approx(-b1 / a, rel=1e-15)
-    assert traj.t_s == pytest.approx((a * a * d + b2 * math.log1p(b1 / b2)) / (a * b1), rel=1e-13)
-    assert traj.t_f - traj.t_s == pytest.approx(math.log1p(b1 / b2) / a, rel=1e-9)
+    assert traj.v_s == pytest.approx(-b1 / a, rel=1e-15, abs=0.0)
+    assert traj.t_s == pytest.approx((a * a * d + b2 * math.log1p(b1 / b2)) / (a * b1), rel=1e-13, abs=0.0)
+    assert traj.t_f - traj.t_s == pytest.approx(math.log1p(b1 / b2) / a, rel=1e-9, abs=0.0)
     y, v, _ = traj.sample([traj.t_s / 2, traj.t_f])  # a·t = 1100 at t_s/2: at the limit to rounding
-    assert float(v[0]) == pytest.approx(-b1 / a, rel=1e-12) and float(y[1]) == 0.2 - d
+    assert float(v[0]) == pytest.approx(-b1 / a, rel=1e-12, abs=0.0) and float(y[1]) == 0.2 - d
 
 
 def test_sample_accepts_integer_times() -> None:
@@ -259,7 +260,7 @@ def test_the_switching_instants_belong_to_the_phase_they_start() -> None:
     y, v, acc = traj.sample([0.0, traj.t_s, traj.t_f])
     assert (float(y[0]), float(v[0]), float(acc[0])) == (0.05, 0.0, 0.0)
     vs = abs(traj.v_s)
-    assert float(acc[1]) == pytest.approx(a * vs + b * (1 + fc), rel=1e-12)  # decelerating a move down
+    assert float(acc[1]) == pytest.approx(a * vs + b * (1 + fc), rel=1e-12, abs=0.0)  # decelerating a move down
     assert (float(y[2]), float(v[2]), float(acc[2])) == (pytest.approx(-0.05, abs=1e-15), 0.0, 0.0)
     assert list(traj.nominal_input([0.0, traj.t_s, traj.t_f])) == [-1.0, 1.0, 0.0]
 
