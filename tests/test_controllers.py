@@ -611,3 +611,21 @@ def test_boundary_parameters_are_accepted() -> None:
     PtosParams(k1_s=0.0, velocity_filter_w=0.0, u_max_v=0.5)
     ptos_continuous_set(0.5, 0.5, 1e-4)
     PtosController(ControllerKind.PTOS, 0.5, 0.5, T)
+
+
+def test_ptos_branches_at_rest_and_at_the_linear_edge() -> None:
+    """sgn(0) = 0 in h1: at rest 0.3 mm short of the target (outside y_l = 0.1 mm) h* = −e, so
+    u = −sat(−e/Φ) = 0.6 (Φ = 0.5 mm). At |e| = y_l exactly the linear h2 = −e + k1·x2 applies."""
+    ctrl = PtosController(ControllerKind.PTOS, 10.0, 5.0, T)
+    ctrl.reset(0.0, 3e-4)
+    assert ctrl.step(0, 0.0).u_v == pytest.approx(0.6, rel=1e-12, abs=0.0)
+    ctrl.reset(-1e-6, 1e-4)  # one step of 1 µm: x2 = 0.7·1e-6/T = 7e-4 m/s, e = y_l
+    p = ctrl.params
+    x2 = 0.7 * 1e-6 / T
+    assert ctrl.step(0, 0.0).u_v == pytest.approx(-(-1e-4 + p.k1_s * x2) / p.phi_m, rel=1e-9, abs=0.0)
+
+
+def test_q_text_of_the_second_order_pair() -> None:
+    """k = g/(1 − p) = 1.5 (the defaults have k = 1, where k and 1/k agree)."""
+    assert q_text(0.3, 0.8, 2) == "Q_B = (0.540 − 0.480 z⁻¹)/(1 − 0.800 z⁻¹)², Q_F = 0.0600/(1 − 0.800 z⁻¹)²"
+    assert q_text(0.3, 0.8) == "Q = 0.300/(1 − 0.800 z⁻¹)"
