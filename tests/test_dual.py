@@ -12,8 +12,10 @@ from rmtc_hil.core.controllers import (
     ControllerKind,
     ErrorRateMode,
     NominalModel,
+    PtosController,
     ReferenceSample,
     TrackingController,
+    make_predictor,
 )
 from rmtc_hil.core.dual import (
     DualStageController,
@@ -27,6 +29,7 @@ from rmtc_hil.core.dual import (
     nmc_projection,
 )
 from rmtc_hil.core.plant import DualStagePlant, StageParams
+from rmtc_hil.core.predictor import DelayPredictor
 from rmtc_hil.core.sim import paper_case, paper_dual_case3, run_seeds
 from rmtc_hil.core.timing import DriveTiming
 
@@ -127,8 +130,11 @@ class _RefFine:
     (y2, ẏ2) with a whole-period delay of ``delay`` samples), ZOH model in closed form."""
 
     def __init__(self, g: FineStageGains, a: float, b: float, r: float, rate: ErrorRateMode, delay: int,
-                 y0: float) -> None:
-        self.g, self.r, self.rate, self.delay = g, r, rate, delay
+                 y0: float, pred: DelayPredictor | None = None) -> None:
+        self.g, self.r, self.rate, self.delay, self.pred = g, r, rate, delay, pred
+        self.y_hat = y0
+        if pred is not None:
+            pred.reset(0.0)
         e = math.exp(-a * T)
         a12 = (1.0 - e) / a
         b1, b2 = b * (T - a12) / a, b * a12
@@ -143,18 +149,23 @@ class _RefFine:
         w = self.g.velocity_filter_w
         self.v = w * self.v + (1 - w) * (y2 - self.y_prev) / T
         self.y_prev = y2
+        u_prev = self.hist[self.delay] if self.pred is None else self.pred.begin()
         if self.g.compensation is FineCompensation.PO:
             a12, a22, bp1, bp2 = self.m
             eq = bp1 * (y2 - self.x1p - a12 * self.x2p) + bp2 * (self.v - a22 * self.x2p)
-            self.q = self.g.q_pole * self.q + self.g.q_gain * (eq - self.hist[self.delay])
+            self.q = self.g.q_pole * self.q + self.g.q_gain * (eq - u_prev)
             self.psi = self.q
             self.x1p, self.x2p = y2, self.v
-        return y2, self.v
+        if self.pred is None:
+            self.y_hat, v_hat = y2, self.v
+        else:  # the predictor (core.predictor, tested on its own) as the law uses it
+            self.y_hat, v_hat = self.pred.predict(y2, self.v, self.psi, u_prev)
+        return self.y_hat, v_hat
 
     def step(self, e_end: float, e_rate_ref: float, extra: float) -> dict[str, float]:
-        g, w, y2 = self.g, self.g.velocity_filter_w, self.y_prev
+        g, w, y2 = self.g, self.g.velocity_filter_w, self.y_hat
         e_star = min(max(e_end, -self.r - y2), self.r - y2)
-        if self.rate is ErrorRateMode.FILTERED_DIFFERENCE:
+        if self.rate is ErrorRateMode.FILTERED_DIFFERENCE and self.pred is None:
             self.edot = w * self.edot + (1 - w) * (e_star - self.e_prev) / T
             self.e_prev = e_star
             edot = self.edot
@@ -163,31 +174,36 @@ class _RefFine:
         mu = g.k_p * e_star + g.k_d * edot
         u = min(max(mu + extra - self.psi, -g.u_max_v), g.u_max_v)
         self.hist = [u, *self.hist[:-1]]
+        if self.pred is not None:
+            self.pred.record(u)
         return {"u_v": u, "u_feedback_v": mu, "u_nmc_v": extra, "error_m": e_star, "error_rate_mps": edot,
                 "psi_hat_v": self.psi, "velocity_mps": self.v}
 
 
-@pytest.mark.parametrize("delay", [0, 2])
+@pytest.mark.parametrize(("delay", "predicted"), [(0, False), (2, False), (1, True)])
 @pytest.mark.parametrize("rate", list(ErrorRateMode))
 @pytest.mark.parametrize("comp", list(FineCompensation))
-def test_dual_stage_step_by_step(comp: FineCompensation, rate: ErrorRateMode, delay: int) -> None:
+def test_dual_stage_step_by_step(comp: FineCompensation, rate: ErrorRateMode, delay: int, predicted: bool) -> None:
     """Fig. 6 composed as the docstring says, every output of every step against the fine reference
-    above and a separate coarse law fed the same n1 (1e-12 of each term's scale: rounding)."""
+    above and a separate coarse law fed the same n1 (1e-12 of each term's scale: rounding); with a
+    whole-period delay either delay-unaware or predicted (delay_compensation)."""
     a1, b1, a2, b2, r = 10.0, 5.0, 8.0, 40.0, 2e-5
-    cg = ControllerGains(error_rate=rate, delay_compensation=False, velocity_filter_w=0.25)
+    cg = ControllerGains(error_rate=rate, delay_compensation=predicted, velocity_filter_w=0.25)
     fg = FineStageGains(k_p=1500.0, k_d=5.0, u_max_v=0.4, compensation=comp, q_gain=0.2, q_pole=0.8,
                         velocity_filter_w=0.35)
     nmc = NmcGains(True, 3000.0, 30.0)
     cm, fm = NominalModel.of(a1, b1, T), NominalModel.of(a2, b2, T)
     dual = DualStageController.build(coarse_kind=ControllerKind.RMTC, coarse_model=cm, fine_model=fm, range_m=r,
                                      coarse_gains=cg, fine_gains=fg, nmc=nmc, input_delay_samples=delay)
-    assert dual.fine.timing.input_delay_samples == delay and dual.fine.predictor is None
+    assert dual.fine.timing.input_delay_samples == delay and (dual.fine.predictor is not None) is predicted
     y1_0, y2_0 = 0.01, 5e-6
     dual.reset(y1_0, y2_0)
     assert (dual.out.n1_v, dual.out.n2_v, dual.out.e_end_m) == (0.0, 0.0, 0.0)
     coarse = TrackingController(ControllerKind.RMTC, cm, cg, input_delay_samples=delay)
     coarse.reset(y1_0)
-    fine = _RefFine(fg, a2, b2, r, rate, delay, y2_0)
+    tm = DriveTiming(input_delay_samples=delay)
+    fine = _RefFine(fg, a2, b2, r, rate, delay, y2_0, make_predictor(fm, tm, True, fg.velocity_filter_w) if predicted
+                    else None)
     h1, h2 = 1 / b1, 1 / b2
     rng = np.random.default_rng(2)
     ref = ReferenceSample()
@@ -216,6 +232,8 @@ def test_dual_stage_step_by_step(comp: FineCompensation, rate: ErrorRateMode, de
             dual.record_sent(0.5 * o.u1_v, 0.5 * o.u2_v)
             coarse.record_sent(0.5 * c.u_v)
             fine.hist[0] = 0.5 * want["u_v"]
+            if fine.pred is not None:
+                fine.pred.replace_last(0.5 * want["u_v"])
     assert clipped > 0
 
 
@@ -234,6 +252,8 @@ def test_fine_controller_defaults_and_reset() -> None:
     f.reset(3e-5)
     assert (f.y_hat, f.v_hat, f.e_star, f.out.u_v) == (3e-5, 0.0, 0.0, 0.0)
     assert f.observe(3e-5) == (3e-5, 0.0)  # at rest where it was reset
+    f.reset()
+    assert f.y_hat == 0.0 and f.step(0.0, 1e-6, 0.0).u_nmc_v == 0.0  # no extra input by default
 
 
 def test_build_defaults() -> None:
@@ -248,6 +268,16 @@ def test_build_defaults() -> None:
     assert d.reference_offsets_s == d.coarse.reference_offsets_s != (0.0, 0.0)
     assert NullMotionController(NmcGains(), 0.2, 0.02).step(1e-4, 0.01) == (0.0, 0.0)  # disabled
     assert NullMotionController(NmcGains(), 0.2, 0.02).step(0.0, 0.0) == (0.0, 0.0)
+    d0 = DualStageController.build(coarse_kind=ControllerKind.RMTC, coarse_model=cm, fine_model=fm, range_m=1e-4)
+    assert d0.coarse.timing.input_delay_samples == 0 and d0.fine.timing.input_delay_samples == 0
+    d0.reset(0.01)
+    assert d0.fine.y_hat == 0.0  # the fine stage at home by default
+    d1 = DualStageController.build(coarse_kind=ControllerKind.RMTC, coarse_model=cm, fine_model=fm, range_m=1e-4,
+                                   timing=tm)
+    assert d1.fine.predictor is not None  # the coarse gains' delay_compensation (default on) switches both
+    with pytest.raises(ValueError) as info:
+        DualStageController(PtosController(ControllerKind.PTOS, 10.0, 5.0, T), d0.fine, d0.nmc)  # type: ignore[arg-type]
+    assert str(info.value) == "coarse: the coarse stage needs a tracking law (not PTOS)"
 
 
 _BAD = [
