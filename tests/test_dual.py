@@ -240,6 +240,7 @@ def test_dual_stage_step_by_step(comp: FineCompensation, rate: ErrorRateMode, de
 def test_fine_controller_defaults_and_reset() -> None:
     fm = NominalModel.of(10.0, 50.0, T)
     f = FineController(fm, FineStageGains(), 1e-4)
+    assert (f.y_hat, f.velocity.step(0.0)) == (0.0, 0.0)  # at rest at 0 without a reset
     assert f.model is fm and f.rate_mode is ErrorRateMode.FILTERED_DIFFERENCE
     assert f.timing.input_delay_samples == 0 and f.predictor is None and f.compensator is None
     tm = DriveTiming(input_delay_samples=1)
