@@ -338,7 +338,7 @@ _OUT_ABS = {"u_v": 1e-12, "u_feedback_v": 1e-12, "psi_hat_v": 1e-12, "u_ff_v": 1
             "error_rate_mps": 1e-13, "velocity_mps": 1e-13}
 
 
-@pytest.mark.parametrize("delay", [0, 2])
+@pytest.mark.parametrize("delay", [0, 1, 2])
 @pytest.mark.parametrize("rate", list(ErrorRateMode))
 @pytest.mark.parametrize(
     ("kind", "extra_gains"),
