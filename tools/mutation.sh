@@ -66,6 +66,9 @@ default_tests() {
     rmtc_hil/core/safety.py)       echo tests/test_safety.py ;;
     rmtc_hil/core/protocol/cia402.py) echo tests/test_protocol_cia402.py ;;
     rmtc_hil/core/protocol/odrive.py) echo tests/test_protocol_odrive.py tests/test_odrive_05.py ;;
+    rmtc_hil/core/protocol/busload.py) echo tests/test_protocol_busload.py tests/test_drivers_data.py ;;
+    rmtc_hil/core/protocol/can_errors.py) echo tests/test_protocol_can_errors.py tests/test_transport.py ;;
+    rmtc_hil/core/protocol/scaling.py) echo tests/test_protocol_scaling.py tests/test_drivers_data.py ;;
     rmtc_hil/core/protocol*)       echo tests/test_protocol_cia402.py tests/test_protocol_odrive.py ;;
     rmtc_hil/edge/drives/cia402.py) echo tests/test_drives_cia402.py ;;
     rmtc_hil/edge/drives/odrive.py) echo tests/test_drives_odrive.py tests/test_odrive_05.py ;;
