@@ -758,3 +758,189 @@ def test_sdo_request_fields() -> None:
     assert c.sdo_address(c.encode_sdo_download_request(0x1800, 2, b"\x01")) == (0x1800, 2)
     with pytest.raises(FrameLengthError):
         c.sdo_address(frame[:7])
+
+
+# ---- every bound on its value, every error text (what the mutation run asked for; docs/testing.md) ----
+
+
+_ERRORS: list[tuple[str, object, type[Exception], str]] = [
+    ("node id 0", lambda: c.check_node_id(0), ValueRangeError, "CANopen node id 0 outside 1..127"),
+    ("node id True", lambda: c.check_node_id(True), ValueRangeError, "CANopen node id True outside 1..127"),
+    ("broadcast with node", lambda: c.cob_id(c.FrameKind.SYNC, 3), ValueRangeError,
+     "SYNC is a broadcast object; it has no node id"),
+    ("node object without node", lambda: c.cob_id(c.FrameKind.TPDO1), ValueRangeError, "TPDO1 needs a node id"),
+    ("12-bit COB-ID", lambda: c.classify(0x800), UnknownFrameError, "COB-ID 2048 is not an 11-bit identifier"),
+    ("COB-ID not an int", lambda: c.classify("0x80"),  # type: ignore[arg-type]
+     UnknownFrameError, "COB-ID '0x80' is not an 11-bit identifier"),
+    ("top COB-ID", lambda: c.classify(0x7FF), UnknownFrameError,
+     "COB-ID 0x7FF is not in the CiA 301 predefined connection set"),
+    ("unmapped PDO", lambda: c.decode_frame(0x281, bytes(6)), UnknownFrameError,
+     "COB-ID 0x281 (TPDO2) has no mapping in this codec"),
+    ("NMT length", lambda: c.decode_nmt(b"\x01"), FrameLengthError, "NMT: got 1 data bytes, expected 2"),
+    ("NMT command", lambda: c.decode_nmt(b"\x03\x00"), ValueRangeError, "NMT command specifier 0x03 unknown"),
+    ("NMT node", lambda: c.decode_nmt(b"\x01\x80"), ValueRangeError, "NMT node id 128 outside 0..127"),
+    ("SYNC counter out", lambda: c.encode_sync(241), ValueRangeError, "SYNC counter 241 outside 1..240"),
+    ("SYNC length", lambda: c.decode_sync(b"\x01\x02"), FrameLengthError, "SYNC: got 2 data bytes, expected 1"),
+    ("SYNC counter in", lambda: c.decode_sync(b"\xf1"), ValueRangeError, "SYNC counter 241 outside 1..240"),
+    ("heartbeat length", lambda: c.decode_heartbeat(b""), FrameLengthError,
+     "heartbeat: got 0 data bytes, expected 1"),
+    ("heartbeat state", lambda: c.decode_heartbeat(b"\x01"), ValueRangeError, "heartbeat state 0x01 unknown"),
+    ("EMCY code", lambda: c.encode_emcy(0x10000, 0), ValueRangeError, "EMCY error code 65536 outside 0..0xFFFF"),
+    ("EMCY register", lambda: c.encode_emcy(0, 0x100), ValueRangeError,
+     "EMCY error register 256 outside 0..0xFF"),
+    ("EMCY manufacturer", lambda: c.encode_emcy(0, 0, b"123456"), ValueRangeError,
+     "EMCY manufacturer field has 6 bytes, at most 5"),
+    ("EMCY length", lambda: c.decode_emcy(bytes(7)), FrameLengthError, "EMCY: got 7 data bytes, expected 8"),
+    ("RPDO1 torque", lambda: c.encode_rpdo1(0, 3001, 3000), ValueRangeError,
+     "target torque 3001 ‰ beyond ±3000 ‰ or not an int"),
+    ("RPDO1 controlword", lambda: c.encode_rpdo1(0x10000, 0), ValueRangeError, "controlword 65536 is not a u16"),
+    ("RPDO1 length", lambda: c.decode_rpdo1(bytes(3)), FrameLengthError, "RPDO1: got 3 data bytes, expected 4"),
+    ("TPDO1 position", lambda: c.encode_tpdo1(0, 2**31), ValueRangeError, "position 2147483648 counts is not an i32"),
+    ("TPDO1 float position", lambda: c.encode_tpdo1(0, 1.0),  # type: ignore[arg-type]
+     ValueRangeError, "position 1.0 counts is not an i32"),
+    ("TPDO1 statusword", lambda: c.encode_tpdo1(0x10000, 0), ValueRangeError, "statusword 65536 is not a u16"),
+    ("TPDO1 length", lambda: c.decode_tpdo1(bytes(5)), FrameLengthError, "TPDO1: got 5 data bytes, expected 6"),
+    ("SDO index", lambda: c.encode_sdo_upload_request(0x10000, 0), ValueRangeError,
+     "SDO address 0x10000:0 out of range"),
+    ("SDO subindex", lambda: c.encode_sdo_upload_request(0x1000, 256), ValueRangeError,
+     "SDO address 0x1000:256 out of range"),
+    ("SDO no data", lambda: c.encode_sdo_download_request(0x1000, 0, b""), ValueRangeError,
+     "expedited SDO carries 1..4 bytes, got 0"),
+    ("SDO abort code", lambda: c.encode_sdo_abort(0x1000, 0, 2**32), ValueRangeError,
+     "SDO abort code 4294967296 is not a u32"),
+    ("SDO segmented", lambda: c.decode_sdo_response(bytes.fromhex("4118100004000000")), ProtocolError,
+     "SDO: only expedited transfers with size indicated are supported"),
+    ("SDO address length", lambda: c.sdo_address(bytes(7)), FrameLengthError, "SDO: got 7 data bytes, expected 8"),
+    ("SDO request length", lambda: c.decode_sdo_request(bytes(7)), FrameLengthError,
+     "SDO request: got 7 data bytes, expected 8"),
+    ("SDO response length", lambda: c.decode_sdo_response(bytes(9)), FrameLengthError,
+     "SDO response: got 9 data bytes, expected 8"),
+    ("SDO request command", lambda: c.decode_sdo_request(bytes.fromhex("a000100000000000")), ProtocolError,
+     "SDO request command byte 0xA0 not supported (expedited only)"),
+    ("SDO response command", lambda: c.decode_sdo_response(bytes.fromhex("2300100000000000")), ProtocolError,
+     "SDO response command byte 0x23 not supported (expedited only)"),
+    ("value type", lambda: c.encode_value(c.DataType.VISIBLE_STRING, 1), ValueRangeError,
+     "data type <DataType.VISIBLE_STRING: 9> has no fixed-size encoding"),
+    ("value type decode", lambda: c.decode_value(c.DataType.VISIBLE_STRING, b"x"), ValueRangeError,
+     "data type <DataType.VISIBLE_STRING: 9> has no fixed-size encoding"),
+    ("value not finite", lambda: c.encode_value(c.DataType.REAL32, float("inf")), ValueRangeError, "inf is not finite"),
+    ("BOOLEAN 2", lambda: c.encode_value(c.DataType.BOOLEAN, 2), ValueRangeError, "BOOLEAN value 2 is not 0 or 1"),
+    ("value length", lambda: c.decode_value(c.DataType.UNSIGNED16, b"\x01"), FrameLengthError,
+     "UNSIGNED16 value: got 1 data bytes, expected 2"),
+    ("TIME length", lambda: c.decode_frame(0x100, bytes(5)), FrameLengthError, "TIME: got 5 data bytes, expected 6"),
+    ("statusword not int", lambda: c.state_from_statusword("x"), ValueRangeError,  # type: ignore[arg-type]
+     "statusword 'x' is not an integer"),
+    ("statusword no state", lambda: c.state_from_statusword(0x0001), ValueRangeError,
+     "statusword 0x0001 matches no CiA 402 state"),
+    ("extra state bits", lambda: c.statusword_for_state(S.FAULT, extra_bits=0x0001), ValueRangeError,
+     "extra statusword bits 0x1 overlap the state bits 0..6"),
+    ("mapping entry 9", lambda: c.pdo_mapping_entry(c.OD_TPDO1_MAPPING_COUNT, 9), ValueRangeError,
+     "PDO mapping entry 9 of 0x1A00:0 does not exist"),
+    ("consumer heartbeat", lambda: c.encode_consumer_heartbeat(128, 0), ValueRangeError,
+     "consumer heartbeat node 128 / 0 ms out of range"),
+]
+
+
+@pytest.mark.parametrize(("fn", "exc", "text"), [e[1:] for e in _ERRORS], ids=[e[0] for e in _ERRORS])
+def test_error_texts(fn: object, exc: type[Exception], text: str) -> None:
+    with pytest.raises(exc) as e:
+        fn()  # type: ignore[operator]
+    assert str(e.value) == text
+
+
+@pytest.mark.parametrize(("fn", "prefix"), [
+    (lambda: c.pack_rpdo1_into(bytearray(3), 0x0F, 0), "RPDO1 does not fit: "),
+    (lambda: c.pack_tpdo1_into(bytearray(5), 0x0237, 0), "TPDO1 does not fit: "),
+    (lambda: c.encode_value(c.DataType.UNSIGNED8, 256), "256 does not fit UNSIGNED8: "),
+])
+def test_error_texts_wrapping_struct(fn: object, prefix: str) -> None:
+    with pytest.raises(ValueRangeError) as e:
+        fn()  # type: ignore[operator]
+    assert str(e.value).startswith(prefix) and len(str(e.value)) > len(prefix)
+
+
+def test_the_od_entries_are_built_by_their_helper() -> None:
+    for entry in c.OBJECTS:
+        assert c._o(c.Obj(entry.index), entry.subindex, entry.data_type, entry.name) == entry
+    assert c._o(c.Obj.STATUSWORD, 0, c.U16, "Statusword") == c.ObjectEntry(0x6041, 0, c.DataType.UNSIGNED16,
+                                                                           "Statusword")
+
+
+def test_pdo_mapping_entries() -> None:
+    assert c.pdo_mapping_entry(c.OD_TPDO1_MAPPING_COUNT, 1) == c.ObjectEntry(
+        0x1A00, 1, c.DataType.UNSIGNED32, "TPDO1 mapped object 1")
+    assert c.pdo_mapping_entry(c.OD_RPDO1_MAPPING_COUNT, 8) == c.ObjectEntry(
+        0x1600, 8, c.DataType.UNSIGNED32, "RPDO1 mapped object 8")
+    for count, i in ((c.OD_TPDO1_MAPPING_COUNT, 0), (c.OD_TPDO1_COB_ID, 1)):  # sub-index 0 / not a mapping count
+        with pytest.raises(ValueRangeError):
+            c.pdo_mapping_entry(count, i)
+
+
+@pytest.mark.parametrize(("node", "ms", "value"), [(0, 0, 0), (127, 0xFFFF, 0x007FFFFF), (5, 200, 0x000500C8),
+                                                   (1, 1, 0x00010001)])
+def test_consumer_heartbeat_entry(node: int, ms: int, value: int) -> None:
+    assert c.encode_consumer_heartbeat(node, ms) == value
+    assert c.decode_consumer_heartbeat(value) == (node, ms)
+
+
+def test_consumer_heartbeat_bounds() -> None:
+    for node, ms in ((128, 5), (-1, 5), (5, 0x10000), (5, -1)):
+        with pytest.raises(ValueRangeError):
+            c.encode_consumer_heartbeat(node, ms)
+    assert c.decode_consumer_heartbeat(0xFFFF_0001) == (0x7F, 1)  # 7-bit node, 16-bit time
+
+
+def test_state_patterns_one_by_one() -> None:
+    assert c._match_state(0x27) is S.OPERATION_ENABLED
+    assert c._match_state(0x40) is S.SWITCH_ON_DISABLED
+    assert c._match_state(0x01) is None
+    assert [c._match_state(i) for i in range(128)] == list(c._STATE_BY_LOW7)
+
+
+def test_no_mode_is_skipped_not_the_end() -> None:
+    m = c.ModeOfOperation
+    assert c.supported_modes_mask((m.NO_MODE, m.CYCLIC_SYNC_TORQUE)) == 0x200
+
+
+def test_statusword_extra_bits_may_fill_bits_7_to_15() -> None:
+    assert c.statusword_for_state(S.FAULT, extra_bits=0xFF80) == 0xFF88
+
+
+def test_defaults_address_all_nodes() -> None:
+    assert c.encode_nmt(c.NmtCommand.RESET_NODE) == b"\x81\x00"
+
+
+def test_bounds_on_their_values() -> None:
+    assert c.decode_sync(b"\x01") == 1
+    assert c.encode_emcy(0xFFFF, 0xFF) == bytes.fromhex("ffffff0000000000")
+    assert c.encode_emcy(0x1000, 0, b"\x01") == bytes.fromhex("0010000100000000")  # padded after, not before
+    assert c.encode_tpdo1(0xFFFF, 0) == bytes.fromhex("ffff00000000")
+    assert c.encode_rpdo1(0xFFFF, 0) == bytes.fromhex("ffff0000")
+    assert c.encode_sdo_upload_request(0, 0) == bytes.fromhex("4000000000000000")
+    assert c.encode_sdo_upload_request(0xFFFF, 0xFF) == bytes.fromhex("40ffffff00000000")
+    assert c.encode_sdo_abort(0x1000, 0, 0) == bytes.fromhex("8000100000000000")
+    assert c.encode_sdo_abort(0x1000, 0, 0xFFFFFFFF) == bytes.fromhex("80001000ffffffff")
+    assert c.classify(0x7FF - 0x80) == (c.FrameKind.HEARTBEAT, 127)
+
+
+def test_sdo_reserved_command_bits_are_ignored() -> None:
+    # CiA 301: an upload request is ccs 2 in bits 5..7, bits 0..4 reserved; a download response likewise
+    assert c.decode_sdo_request(bytes.fromhex("4141600000000000")) == c.SdoMessage(c.SdoKind.UPLOAD_REQUEST, 0x6041, 0)
+    assert c.decode_sdo_response(bytes.fromhex("6140600000000000")).kind is c.SdoKind.DOWNLOAD_RESPONSE
+
+
+def test_value_codec_golden() -> None:
+    assert c.encode_value(c.DataType.REAL32, 1.5) == bytes.fromhex("0000c03f")
+    assert c.decode_value(c.DataType.REAL32, bytes.fromhex("0000c03f")) == 1.5
+    assert c.encode_value(c.DataType.BOOLEAN, 0) == b"\x00"
+    assert c.encode_value(c.DataType.BOOLEAN, 1) == b"\x01"
+
+
+def test_time_is_passed_up_raw() -> None:
+    assert c.decode_frame(0x100, bytes(range(6))) == (c.FrameKind.TIME, 0, bytes(range(6)))
+
+
+def test_emcy_text_of_every_exact_code() -> None:
+    for code, text in c.EMCY_TEXT.items():
+        assert c.emcy_text(code) == text
+    assert c.emcy_text(0x1000) == "generic error"  # its class (0x1xxx) has no text of its own
