@@ -374,3 +374,135 @@ def test_fuzz_decode_05(arb: int, data: bytes, remote: bool, dlc: int | None) ->
     assert isinstance(msg, o.OdriveMessage)  # type: ignore[arg-type,misc]
     if not remote and not isinstance(msg, o.RemoteRequest):
         assert o.decode(*o.encode(node, msg, firmware=V05), firmware=V05) == (node, msg)
+
+
+# ---- every bound on its value, every error text (what the mutation run asked for; docs/testing.md) ----
+
+_V05 = o.OdriveFirmware.V0_5
+_IDLE = o.AxisState.IDLE
+_ERRORS: list[tuple[str, object, type[Exception], str]] = [
+    ("firmware", lambda: o.firmware_spec("0.6"), ValueRangeError,  # type: ignore[arg-type]
+     "ODrive firmware '0.6' is not one of '0.5', '0.6' (an OdriveFirmware)"),
+    ("node 64", lambda: o.check_node_id(64), ValueRangeError, "ODrive node id 64 outside 0..63"),
+    ("node True", lambda: o.check_node_id(True), ValueRangeError, "ODrive node id True outside 0..63"),
+    ("12-bit id", lambda: o.split_arbitration_id(0x800), UnknownFrameError,
+     "arbitration id 2048 is not an 11-bit identifier"),
+    ("command 0.6", lambda: o.split_arbitration_id(0x00C), UnknownFrameError,
+     "arbitration id 0x00C: command 0x0C not in the ODrive 0.6.x table"),
+    ("command 0.5", lambda: o.split_arbitration_id(0x01C, firmware=_V05), UnknownFrameError,
+     "arbitration id 0x01C: command 0x1C not in the ODrive 0.5.x table"),
+    ("torque target", lambda: o.encode_payload(o.Torques(math.inf, 0.0)), ValueRangeError,
+     "torque_target inf is not a finite float32"),
+    ("torque estimate", lambda: o.encode_payload(o.Torques(0.0, math.nan)), ValueRangeError,
+     "torque_estimate nan is not a finite float32"),
+    ("axis_error u32", lambda: o.encode_payload(o.Heartbeat(2**32, _IDLE, 0, False)), ValueRangeError,
+     "axis_error 4294967296 is not a u32"),
+    ("axis_error bool", lambda: o.encode_payload(o.Heartbeat(True, _IDLE, 0, False)), ValueRangeError,
+     "axis_error True is not a u32"),
+    ("procedure_result", lambda: o.encode_payload(o.Heartbeat(0, _IDLE, 256, False)), ValueRangeError,
+     "procedure_result 256 is not a u8"),
+    ("0.5 axis_error", lambda: o.encode_payload(o.Heartbeat05(-1, _IDLE), firmware=_V05), ValueRangeError,
+     "axis_error -1 is not a u32"),
+    ("active_errors", lambda: o.encode_payload(o.Error(-1, 0)), ValueRangeError, "active_errors -1 is not a u32"),
+    ("disarm_reason", lambda: o.encode_payload(o.Error(0, 2**32)), ValueRangeError,
+     "disarm_reason 4294967296 is not a u32"),
+    ("motor_error", lambda: o.encode_payload(o.MotorErrorReport(2**64), firmware=_V05), ValueRangeError,
+     "motor_error 18446744073709551616 is not a u64"),
+    ("encoder_error", lambda: o.encode_payload(o.EncoderErrorReport(2**32), firmware=_V05), ValueRangeError,
+     "encoder_error 4294967296 is not a u32"),
+    ("controller_error", lambda: o.encode_payload(o.ControllerErrorReport(2**32), firmware=_V05), ValueRangeError,
+     "controller_error 4294967296 is not a u32"),
+    ("torque limit", lambda: o.pack_set_input_torque_into(bytearray(4), 2.0, 1.5), ValueRangeError,
+     "torque 2.0 N·m beyond ±1.5 N·m or not finite"),
+    ("torque length", lambda: o.unpack_set_input_torque(bytes(3)), FrameLengthError,
+     "Set_Input_Torque: got 3 data bytes, expected 4..8"),
+    ("torque NaN", lambda: o.unpack_set_input_torque(struct.pack("<f", math.nan)), ValueRangeError,
+     "Set_Input_Torque carries a non-finite torque nan"),
+    ("estimates NaN", lambda: o.pack_encoder_estimates_into(bytearray(8), math.nan, 0.0), ValueRangeError,
+     "encoder estimates (nan, 0.0) not finite float32"),
+    ("estimates length", lambda: o.unpack_encoder_estimates(bytes(7)), FrameLengthError,
+     "Get_Encoder_Estimates: got 7 data bytes, expected 8"),
+    ("estimates inf", lambda: o.unpack_encoder_estimates(struct.pack("<ff", 0.0, math.inf)), ValueRangeError,
+     "Get_Encoder_Estimates carries non-finite values (0.0, inf)"),
+    ("0.6 heartbeat on 0.5", lambda: o.encode_payload(o.Heartbeat(0, _IDLE, 0, False), firmware=_V05),
+     ValueRangeError, "Heartbeat(axis_error=0, axis_state=<AxisState.IDLE: 1>, procedure_result=0, "
+                      "trajectory_done=False) is not an ODrive 0.5.x data message"),
+    ("0.5 identify", lambda: o.encode_payload(o.ClearErrors(True), firmware=_V05), ValueRangeError,
+     "Clear_Errors: firmware 0.5.x has no Identify byte (it sends no data)"),
+    ("encode a request", lambda: o.encode(1, o.RemoteRequest(o.CommandId.HEARTBEAT, 8)), ValueRangeError,
+     "RemoteRequest(cmd=<CommandId.HEARTBEAT: 1>, dlc=8) is not an ODrive 0.6.x data message "
+     "(use encode_request for RTR)"),
+    ("request a command", lambda: o.encode_request(1, o.CommandId.SET_INPUT_TORQUE), ValueRangeError,
+     "<CommandId.SET_INPUT_TORQUE: 14> cannot be requested by a remote frame on firmware 0.6.x"),
+    ("request 0.5 heartbeat", lambda: o.encode_request(1, o.CommandId.HEARTBEAT, firmware=_V05), ValueRangeError,
+     "<CommandId.HEARTBEAT: 1> cannot be requested by a remote frame on firmware 0.5.x"),
+    ("heartbeat state", lambda: o.decode_payload(o.CommandId.HEARTBEAT, bytes([0, 0, 0, 0, 15, 0, 0, 0])),
+     ValueRangeError, "axis_state 15 unknown"),
+    ("0.5 heartbeat state", lambda: o.decode_payload(o.CommandId.HEARTBEAT, bytes([0, 0, 0, 0, 15, 0, 0, 0]),
+                                                     firmware=_V05), ValueRangeError, "axis_state 15 unknown"),
+    ("requested state", lambda: o.decode_payload(o.CommandId.SET_AXIS_STATE, bytes([99, 0, 0, 0])),
+     ValueRangeError, "requested axis state 99 unknown"),
+    ("control mode", lambda: o.decode_payload(o.CommandId.SET_CONTROLLER_MODE, bytes([9, 0, 0, 0, 1, 0, 0, 0])),
+     ValueRangeError, "control_mode 9 unknown"),
+    ("input mode", lambda: o.decode_payload(o.CommandId.SET_CONTROLLER_MODE, bytes([1, 0, 0, 0, 9, 0, 0, 0])),
+     ValueRangeError, "input_mode 9 unknown"),
+    ("0.6 command on 0.5", lambda: o.decode_payload(o.CommandId.GET_TORQUES, bytes(8), firmware=_V05),
+     UnknownFrameError, "command <CommandId.GET_TORQUES: 28> not in the ODrive 0.5.x table"),
+    ("short", lambda: o.decode_payload(o.CommandId.HEARTBEAT, bytes(7)), FrameLengthError,
+     "Heartbeat: got 7 data bytes, expected 8..8"),
+    ("long", lambda: o.decode_payload(o.CommandId.SET_INPUT_TORQUE, bytes(9)), FrameLengthError,
+     "Set_Input_Torque: got 9 data bytes, expected 4..8"),
+    ("torques NaN", lambda: o.decode_payload(o.CommandId.GET_TORQUES, struct.pack("<ff", math.nan, 0.0)),
+     ValueRangeError, "Get_Torques carries non-finite values (nan, 0.0)"),
+    ("remote command", lambda: o.decode(0x2E, b"", is_remote=True), UnknownFrameError,
+     "remote frame for Set_Input_Torque (0x02E), which is not requestable"),
+    ("remote DLC", lambda: o.decode(0x29, b"", is_remote=True, dlc=9), FrameLengthError,
+     "remote frame DLC 9 outside 0..8"),
+]
+
+
+@pytest.mark.parametrize(("fn", "exc", "text"), [e[1:] for e in _ERRORS], ids=[e[0] for e in _ERRORS])
+def test_error_texts(fn: object, exc: type[Exception], text: str) -> None:
+    with pytest.raises(exc) as e:
+        fn()  # type: ignore[operator]
+    assert str(e.value) == text
+
+
+@pytest.mark.parametrize(("fn", "prefix"), [
+    (lambda: o.pack_set_input_torque_into(bytearray(3), 1.0), "Set_Input_Torque does not fit: "),
+    (lambda: o.pack_encoder_estimates_into(bytearray(7), 0.0, 0.0), "Get_Encoder_Estimates does not fit: "),
+])
+def test_error_texts_wrapping_struct(fn: object, prefix: str) -> None:
+    with pytest.raises(ValueRangeError) as e:
+        fn()  # type: ignore[operator]
+    assert str(e.value).startswith(prefix) and len(str(e.value)) > len(prefix)
+
+
+def test_error_text() -> None:
+    assert o.error_text(0, o.OdriveError) == "0x00000000 (none)"
+    assert o.error_text(0x01000080, o.OdriveError) == "0x01000080 (WATCHDOG_TIMER_EXPIRED, unknown 0x80)"
+    assert o.error_text(0x800, o.AxisError05) == "0x00000800 (WATCHDOG_TIMER_EXPIRED)"
+    assert o.error_text(1 << 35 | 1, o.MotorError05, 16) == (
+        "0x0000000800000001 (PHASE_RESISTANCE_OUT_OF_RANGE, UNBALANCED_PHASES)")
+    assert o.odrive_error_text(0x01000000) == "0x01000000 (WATCHDOG_TIMER_EXPIRED)"
+    assert o.odrive_error_text(0x800, _V05) == "0x00000800 (WATCHDOG_TIMER_EXPIRED)"
+
+
+def test_float32_bounds_are_inclusive() -> None:
+    big = o.FLOAT32_MAX
+    assert o.encode_payload(o.Torques(-big, big)) == struct.pack("<ff", -big, big)
+    for pos, vel in ((big, -big), (-big, big)):
+        buf = bytearray(8)
+        o.pack_encoder_estimates_into(buf, pos, vel)
+        assert bytes(buf) == struct.pack("<ff", pos, vel)
+        assert o.unpack_encoder_estimates(bytes(buf)) == (pos, vel)
+    buf = bytearray(4)
+    o.pack_set_input_torque_into(buf, -1.5, 1.5)
+    assert o.unpack_set_input_torque(bytes(buf)) == -1.5
+
+
+def test_unsigned_bounds_are_inclusive() -> None:
+    hb = o.Heartbeat(2**32 - 1, _IDLE, 255, True)
+    assert o.encode_payload(hb) == bytes.fromhex("ffffffff01ff0100")
+    assert o.encode_payload(o.MotorErrorReport(2**64 - 1), firmware=_V05) == b"\xff" * 8
+    assert o.encode_payload(o.Error(0, 2**32 - 1)) == bytes.fromhex("00000000ffffffff")
