@@ -72,6 +72,8 @@ default_tests() {
     rmtc_hil/core/protocol*)       echo tests/test_protocol_cia402.py tests/test_protocol_odrive.py ;;
     rmtc_hil/edge/drives/cia402.py) echo tests/test_drives_cia402.py ;;
     rmtc_hil/edge/drives/odrive.py) echo tests/test_drives_odrive.py tests/test_odrive_05.py ;;
+    rmtc_hil/edge/drives/base.py) echo tests/test_drives_base.py tests/test_drives_cia402.py tests/test_drives_odrive.py ;;
+    rmtc_hil/edge/drives/factory.py) echo tests/test_drives_factory.py tests/test_drives_config.py ;;
     rmtc_hil/edge/drives*)         echo tests/test_drives_cia402.py tests/test_drives_odrive.py \
                                         tests/test_drives_config.py tests/test_drives_fakes.py ;;
     *) local stem; stem=$(basename "$1" .py)
