@@ -1,23 +1,27 @@
-"""Cia402Drive / Cia402Master against a raw-frame fake node on python-can's virtual bus."""
+"""Cia402Drive / Cia402Master against a raw-frame fake node on python-can's virtual bus, and without a bus
+(frames handed to on_frame, a stub transport, a stub canopen node) for the exact texts and frames."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any, cast
 
 import can
+import canopen
 import pytest
 from test_drives_fakes import FakeCia402Node
 
 from rmtc_hil.config.drives import AxisDriveConfig, DriveProtocol, DrivesConfig, Interface
 from rmtc_hil.config.scaling import DriveFamily, default_scaling_path, load_scaling
 from rmtc_hil.core.protocol import cia402 as co
+from rmtc_hil.edge.drives import cia402 as drv
 from rmtc_hil.edge.drives.base import Drive, DriveState
 from rmtc_hil.edge.drives.cia402 import Cia402Drive, Cia402Master, Cia402Options, emcy_text
 from rmtc_hil.edge.drives.factory import build_drive_group
-from rmtc_hil.edge.transport import CanTransport
-from rmtc_hil.errors import DriveError, DriveFault, TimeoutError_
+from rmtc_hil.edge.transport import CanTransport, FakeClock
+from rmtc_hil.errors import BusError, DriveError, DriveFault, TimeoutError_, UnknownFrameError
 
 SCALING = load_scaling(default_scaling_path(DriveFamily.CIA402)).axis("coarse")
 
@@ -354,3 +358,385 @@ def test_factory_builds_a_cia402_group(virtual_channel: str) -> None:
         group.close()
         for n in nodes:
             n.stop()
+
+
+# ---- without a bus: frames handed to on_frame, the frames write/stop send (recorded by a stub transport),
+# the SDO helpers on a stub canopen node, each with its exact fault reason or error text ---------------
+SW_ENABLED = co.statusword_for_state(co.Cia402State.OPERATION_ENABLED)  # 0x0237
+SW_FAULT = co.statusword_for_state(co.Cia402State.FAULT)  # 0x0208
+
+
+class _Transport:
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+        self.handlers: dict[int, Any] = {}
+        self.now_ns = FakeClock(1_000_000_000)
+        self.fail: Exception | None = None
+
+    def register(self, arbitration_id: int, handler: Any, *, remote: bool = False) -> None:
+        self.handlers[arbitration_id] = handler
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        if self.fail is not None:
+            raise self.fail
+        self.sent.append((arbitration_id, bytes(data)))
+        return True
+
+
+def _rig(**opts: Any) -> tuple[Cia402Drive, _Transport, Cia402Master]:
+    t = _Transport()
+    tr = cast(CanTransport, t)
+    master = Cia402Master(tr, node_id=0x7F, heartbeat_period_s=0.02)
+    return Cia402Drive("coarse", 3, tr, SCALING, master, Cia402Options(**opts)), t, master
+
+
+def _tpdo(d: Cia402Drive, sw: int, counts: int = 0, t_ns: int = 5) -> None:
+    d.on_frame(0x183, co.encode_tpdo1(sw, counts), t_ns)
+
+
+def test_identifiers_and_registration() -> None:
+    d, t, m = _rig()
+    assert d.arbitration_ids() == (0x183, 0x83, 0x703, 0x583, 0x603)
+    assert (d.tpdo1_cob, d.rpdo1_cob, d.emcy_cob, d.heartbeat_cob, d.sdo_tx_cob, d.sdo_rx_cob) == (
+        0x183, 0x203, 0x83, 0x703, 0x583, 0x603)
+    for cob in d.arbitration_ids():
+        assert t.handlers[cob] == d.on_frame
+    for cob in (0x000, 0x080, 0x77F):  # the master's own frames, echoed by the SDO session's bus
+        t.handlers[cob](cob, b"", 0)
+    assert m.own_frames_seen == 3
+    assert d.options == Cia402Options()
+    assert (d.heartbeat_timeout_ns, d.state, d.cia402_state, d.statusword_fault) == (
+        0.2e9, DriveState.UNCONFIGURED, None, False)
+
+
+def test_tpdo1_is_a_sample_in_metres() -> None:
+    d, _, _ = _rig()
+    _tpdo(d, SW_ENABLED, 131072, t_ns=77)
+    fb = d.read()
+    assert (fb.position_m, fb.velocity_mps, fb.rx_time_ns, fb.sequence, fb.fault) == (
+        131072 / SCALING.counts_per_m, None, 77, 1, False)
+    assert d.statusword == SW_ENABLED and d.cia402_state is co.Cia402State.OPERATION_ENABLED
+    _tpdo(d, 0x0201)  # matches no state
+    assert d.cia402_state is None and d.state is DriveState.UNCONFIGURED
+
+
+def test_statusword_fault_bit_latches_with_the_last_emcy() -> None:
+    d, _, _ = _rig()
+    d.on_frame(0x83, co.encode_emcy(0x2310, 0x03), 1)  # before configure(): latches, and is remembered
+    assert d.fault_reason == "coarse (node 3): EMCY 0x2310 (continuous over-current), error register 0x03"
+    d._state = DriveState.CONFIGURED  # as configure() leaves it
+    _tpdo(d, SW_FAULT)
+    assert d.state is DriveState.FAULT and d.statusword_fault
+    assert d.fault_reason == ("coarse (node 3): statusword fault bit set (0x0208); "
+                              "last EMCY 0x2310 (continuous over-current)")
+    _tpdo(d, SW_FAULT | 0x8000)  # latched already: the first reason stays
+    assert d.fault_reason is not None and "(0x0208)" in d.fault_reason
+
+
+def test_statusword_fault_bit_without_emcy() -> None:
+    d, _, _ = _rig()
+    d._state = DriveState.DISABLED
+    d.on_frame(0x83, co.encode_emcy(0, 0), 1)  # an error reset: recorded, no fault
+    assert (d.state, d.emcy_count, d.last_emcy) == (DriveState.DISABLED, 1, co.Emcy(0, 0))
+    _tpdo(d, SW_FAULT)
+    assert d.fault_reason == "coarse (node 3): statusword fault bit set (0x0208)"
+
+
+@pytest.mark.parametrize(("sw", "name"), [(0x0233, "SWITCHED_ON"), (0x0217, "QUICK_STOP_ACTIVE"),
+                                          (0x0201, "invalid statusword 0x0201")])
+def test_leaving_operation_enabled_while_enabled_latches(sw: int, name: str) -> None:
+    d, _, _ = _rig()
+    d._state = DriveState.ENABLED
+    _tpdo(d, SW_ENABLED | 0x0400)  # target reached, still enabled
+    assert d.state is DriveState.ENABLED
+    _tpdo(d, sw)
+    assert d.fault_reason == f"coarse (node 3): drive left OPERATION_ENABLED: {name} (statusword 0x{sw:04X})"
+
+
+def test_leaving_operation_enabled_is_not_a_fault_unless_enabled() -> None:
+    d, _, _ = _rig()
+    for st in (DriveState.CONFIGURED, DriveState.DISABLED):
+        d._state = st
+        _tpdo(d, 0x0233)
+        assert d.state is st
+
+
+def test_heartbeats() -> None:
+    d, _, _ = _rig()
+    d.on_frame(0x703, b"\x00", 10)  # boot-up before configure(): just recorded
+    assert (d.nmt_state, d.last_heartbeat_ns, d.state) == (co.NmtState.BOOTUP, 10, DriveState.UNCONFIGURED)
+    d._state = DriveState.CONFIGURED
+    d.on_frame(0x703, b"\x7f", 11)  # pre-operational while CONFIGURED: fine
+    assert (d.nmt_state, d.last_heartbeat_ns, d.state) == (co.NmtState.PRE_OPERATIONAL, 11, DriveState.CONFIGURED)
+    d.on_frame(0x703, b"\x00", 12)
+    assert d.fault_reason == "coarse (node 3): drive rebooted (boot-up heartbeat)"
+    d.on_frame(0x703, b"\x04", 13)  # FAULT already: recorded, reason kept
+    assert (d.nmt_state, d.last_heartbeat_ns) == (co.NmtState.STOPPED, 13)
+    assert d.fault_reason == "coarse (node 3): drive rebooted (boot-up heartbeat)"
+
+
+@pytest.mark.parametrize("st", [DriveState.ENABLED, DriveState.DISABLED])
+def test_leaving_nmt_operational_latches_unless_configured(st: DriveState) -> None:
+    d, _, _ = _rig()
+    d._state = st
+    d.on_frame(0x703, b"\x05", 1)
+    assert d.state is st
+    d.on_frame(0x703, b"\x7f", 2)
+    assert d.fault_reason == "coarse (node 3): drive left NMT OPERATIONAL: PRE_OPERATIONAL"
+
+
+def test_emcy_and_sdo_and_strangers() -> None:
+    d, _, _ = _rig()
+    d._state = DriveState.ENABLED
+    d.on_frame(0x83, co.encode_emcy(0x8130, 0x11), 1)
+    d.on_frame(0x83, co.encode_emcy(0x5000, 0x01), 2)
+    assert d.emcy_count == 2 and d.last_emcy == co.Emcy(0x5000, 0x01)
+    assert d.fault_reason == "coarse (node 3): EMCY 0x8130 (life guard or heartbeat error), error register 0x11"
+    d.on_frame(0x583, bytes(8), 3)
+    d.on_frame(0x603, bytes(8), 4)
+    assert d.sdo_frames_ignored == 2
+    with pytest.raises(UnknownFrameError) as e:
+        d.on_frame(0x184, bytes(6), 5)
+    assert str(e.value) == "0x184 is not a frame of node 3"
+
+
+def test_write_sends_torque_only_when_enabled() -> None:
+    d, t, _ = _rig()
+    d.write(1.0, 0)  # UNCONFIGURED: nothing on the wire
+    assert t.sent == []
+    d._state = DriveState.ENABLED
+    d.write(1.0, 0)  # 0.1911 N·m / 0.637 N·m = 300 ‰
+    d.write(-0.0049, 0)  # -1.47 ‰ -> -1
+    d.write(100.0, 0)
+    assert t.sent == [(0x203, co.encode_rpdo1(0x0F, 300)), (0x203, co.encode_rpdo1(0x0F, -1)),
+                      (0x203, co.encode_rpdo1(0x0F, 3000))]
+    assert d.command_permille == 3000 and d.commands_clamped == 1
+    d.write(float("nan"), 0)
+    assert t.sent[-1] == (0x203, co.encode_rpdo1(0x00, 0)) and d.command_permille == 0
+    assert d.state is DriveState.FAULT
+    d.write(2.0, 0)  # FAULT: zero torque, power stage held off
+    assert t.sent[-1] == (0x203, co.encode_rpdo1(0x00, 0))
+
+
+def test_write_when_disabled_holds_the_stop_controlword() -> None:
+    d, t, _ = _rig()
+    d._state = DriveState.ENABLED
+    d.write(1.0, 0)
+    d.quick_stop()
+    assert d.state is DriveState.DISABLED and d.command_permille == 0
+    d.write(1.0, 0)
+    assert t.sent[-3:] == [(0x203, co.encode_rpdo1(0x02, 0)), (0x080, b""), (0x203, co.encode_rpdo1(0x02, 0))]
+    d.disable()
+    d.write(1.0, 0)
+    assert t.sent[-3:] == [(0x203, co.encode_rpdo1(0x06, 0)), (0x080, b""), (0x203, co.encode_rpdo1(0x06, 0))]
+
+
+def test_stopping_keeps_unconfigured_and_fault() -> None:
+    d, t, _ = _rig()
+    d.disable()  # UNCONFIGURED: nothing to send
+    assert t.sent == [] and d.state is DriveState.UNCONFIGURED
+    d.quick_stop()  # sent (the node may be powered), state unchanged
+    assert t.sent == [(0x203, co.encode_rpdo1(0x02, 0)), (0x080, b"")] and d.state is DriveState.UNCONFIGURED
+    d._state = DriveState.ENABLED
+    d.command_permille = 5
+    d._latch_fault("x")
+    d.disable()
+    assert d.state is DriveState.FAULT and d.command_permille == 0
+    d.command_permille = 5
+    d.quick_stop()
+    assert d.state is DriveState.FAULT and d.command_permille == 0
+
+
+def test_stopping_never_raises_when_the_bus_is_gone() -> None:
+    d, t, _ = _rig()
+    d._state = DriveState.ENABLED
+    t.fail = BusError("bus down")
+    d.quick_stop()
+    d.disable()
+    assert (d.suppressed_errors, d.last_suppressed_error, d.state) == (2, "bus down", DriveState.DISABLED)
+
+
+def test_master_sync_and_heartbeat() -> None:
+    t = _Transport()
+    m = Cia402Master(cast(CanTransport, t), node_id=0x70, heartbeat_period_s=0.01)
+    assert m.send_sync() and m.send_sync()
+    assert t.sent == [(0x080, b""), (0x080, b"")] and m.syncs_sent == 2
+    t.sent.clear()
+    m.tick(100)
+    m.tick(100 + 9_999_999)
+    m.tick(100 + 10_000_000)  # due exactly one period later
+    assert t.sent == [(0x770, b"\x05")] * 2 and m.heartbeats_sent == 2
+    t.sent.clear()
+    assert m.send_nmt(co.NmtCommand.START_REMOTE_NODE, 3)
+    assert m.send_nmt(co.NmtCommand.RESET_NODE)
+    assert t.sent == [(0x000, b"\x01\x03"), (0x000, b"\x81\x00")]
+
+
+def test_master_sync_counter_wraps_at_240() -> None:
+    t = _Transport()
+    m = Cia402Master(cast(CanTransport, t), sync_counter=True)
+    m._counter = 239
+    for _ in range(3):
+        m.send_sync()
+    assert t.sent == [(0x080, b"\xf0"), (0x080, b"\x01"), (0x080, b"\x02")]
+    assert m.heartbeat_cob == 0x77F and m.node_id == 0x7F and m.heartbeat_period_ns == 50_000_000
+
+
+@pytest.mark.parametrize(("s", "ms"), [(0.05, 50), (0.2, 200), (0.0004, 1), (0.0016, 2), (1e-9, 1)])
+def test_ms(s: float, ms: int) -> None:
+    assert drv._ms(s) == ms
+
+
+# ---- the SDO helpers on a stub canopen node ------------------------------------------------------
+
+
+class _Sdo:
+    def __init__(self) -> None:
+        self.values: dict[tuple[int, int], bytes] = {}
+        self.downloads: list[tuple[int, int, bytes]] = []
+        self.fail: Exception | None = None
+
+    def upload(self, index: int, sub: int) -> bytes:
+        if self.fail is not None:
+            raise self.fail
+        return self.values[(index, sub)]
+
+    def download(self, index: int, sub: int, data: bytes) -> None:
+        if self.fail is not None:
+            raise self.fail
+        self.downloads.append((index, sub, bytes(data)))
+
+
+class _Entry:
+    def __init__(self, default: object) -> None:
+        self.default = default
+
+
+class _Node:
+    def __init__(self, od: dict[int, dict[int, _Entry]] | None = None) -> None:
+        self.sdo = _Sdo()
+        self.object_dictionary = od or {}
+
+
+def _node(od: dict[int, dict[int, _Entry]] | None = None) -> tuple[_Node, canopen.RemoteNode]:
+    n = _Node(od)
+    return n, cast(canopen.RemoteNode, n)
+
+
+def test_sdo_read_decodes_the_entry_type_from_a_padded_answer() -> None:
+    d, _, _ = _rig()
+    n, node = _node()
+    n.sdo.values[(0x6041, 0)] = bytes.fromhex("37020000")  # padded to 4 bytes by some servers
+    n.sdo.values[(0x6061, 0)] = b"\xf6\x00"  # INTEGER8 -10
+    assert d._sdo_read(node, co.OD_STATUSWORD) == 0x0237
+    assert d._sdo_read(node, co.OD_MODES_OF_OPERATION_DISPLAY) == -10
+    n.sdo.values[(0x1000, 0)] = b"\x01"  # too short for an UNSIGNED32
+    with pytest.raises(DriveError) as e:
+        d._sdo_read(node, co.OD_DEVICE_TYPE)
+    assert str(e.value) == "coarse: SDO read 0x1000:0: UNSIGNED32 value: got 1 data bytes, expected 4"
+
+
+def test_sdo_write_encodes_the_entry_type() -> None:
+    d, _, _ = _rig()
+    n, node = _node()
+    d._sdo_write(node, co.OD_MODES_OF_OPERATION, 10)
+    d._sdo_write(node, co.OD_SOFTWARE_POSITION_LIMIT_MIN, -5)
+    assert n.sdo.downloads == [(0x6060, 0, b"\x0a"), (0x607D, 1, b"\xfb\xff\xff\xff")]
+
+
+@pytest.mark.parametrize(
+    ("exc", "kind", "text"),
+    [
+        (canopen.SdoAbortedError(0x06020000), DriveError,
+         "coarse: SDO write 0x6060:0 (Modes of operation) = 10 aborted by node 3: Code 0x06020000, "
+         "Object does not exist"),
+        (canopen.SdoCommunicationError("No SDO response received"), TimeoutError_,
+         "coarse: SDO write 0x6060:0 (Modes of operation) = 10: node 3 did not answer (No SDO response received)"),
+        (can.CanError("tx failed"), BusError, "coarse: SDO write 0x6060:0 (Modes of operation) = 10: tx failed"),
+        (OSError("ENETDOWN"), BusError, "coarse: SDO write 0x6060:0 (Modes of operation) = 10: ENETDOWN"),
+    ],
+)
+def test_sdo_errors_name_the_object(exc: Exception, kind: type[Exception], text: str) -> None:
+    d, _, _ = _rig()
+    n, node = _node()
+    n.sdo.fail = exc
+    with pytest.raises(kind) as e:
+        d._sdo_write(node, co.OD_MODES_OF_OPERATION, 10)
+    assert str(e.value) == text
+
+
+def test_sdo_read_errors_name_the_object_without_a_value() -> None:
+    d, _, _ = _rig()
+    n, node = _node()
+    n.sdo.fail = canopen.SdoCommunicationError("timeout")
+    with pytest.raises(TimeoutError_) as e:
+        d._sdo_read(node, co.OD_STATUSWORD)
+    assert str(e.value) == "coarse: SDO read 0x6041:0 (Statusword): node 3 did not answer (timeout)"
+    with pytest.raises(TimeoutError_) as e:
+        d._sdo_raw_write(node, 0x1A00, 0, co.DataType.UNSIGNED8, 0)
+    assert str(e.value) == "coarse: SDO write 0x1A00:0 = 0: node 3 did not answer (timeout)"
+
+
+def _mapping_od(index: int, values: list[int]) -> dict[int, dict[int, _Entry]]:
+    return {index: {0: _Entry(len(values)), **{i + 1: _Entry(v) for i, v in enumerate(values)}}}
+
+
+def test_map_pdo_follows_the_cia301_procedure() -> None:
+    d, _, _ = _rig()
+    n, node = _node(_mapping_od(0x1A00, [0x60410010, 0x60640020]))
+    d._map_pdo(node, co.Obj.TPDO1_COMM, co.Obj.TPDO1_MAPPING, 0x183, co.TPDO1_MAPPING)
+    u32 = co.DataType.UNSIGNED32
+    assert n.sdo.downloads == [
+        (0x1800, 1, co.encode_value(u32, 0x80000183)),  # invalid while mapping
+        (0x1A00, 0, b"\x00"),
+        (0x1A00, 1, co.encode_value(u32, 0x60410010)),
+        (0x1A00, 2, co.encode_value(u32, 0x60640020)),
+        (0x1A00, 0, b"\x02"),
+        (0x1800, 2, b"\x01"),  # synchronous, every SYNC
+        (0x1800, 1, co.encode_value(u32, 0x183)),  # valid again
+    ]
+
+
+def test_map_pdo_refuses_an_eds_that_is_not_the_codec_layout() -> None:
+    d, _, _ = _rig()
+    n, node = _node(_mapping_od(0x1600, [0x60400010]))
+    with pytest.raises(DriveError) as e:
+        d._map_pdo(node, co.Obj.RPDO1_COMM, co.Obj.RPDO1_MAPPING, 0x203, co.RPDO1_MAPPING)
+    assert str(e.value) == (f"{d.options.eds_path}: 0x1600 maps ['0x60400010'], the codec's cyclic layout is "
+                            "['0x60400010', '0x60710010']")
+    assert n.sdo.downloads == []
+    _, node2 = _node({})
+    with pytest.raises(DriveError) as e:
+        d._map_pdo(node2, co.Obj.RPDO1_COMM, co.Obj.RPDO1_MAPPING, 0x203, co.RPDO1_MAPPING)
+    assert str(e.value).startswith(f"{d.options.eds_path}: PDO mapping 0x1600 unreadable: ")
+
+
+class _Nmt:
+    def __init__(self, answers: list[object]) -> None:
+        self.answers = answers
+        self.timeouts: list[float] = []
+
+    def wait_for_heartbeat(self, timeout: float) -> str:
+        self.timeouts.append(timeout)
+        a = self.answers.pop(0) if self.answers else canopen.nmt.NmtError("no heartbeat")
+        if isinstance(a, Exception):
+            raise a
+        return cast(str, a)
+
+
+def test_wait_operational() -> None:
+    d, _, _ = _rig()
+    node = _Node()
+    nmt = _Nmt([canopen.nmt.NmtError("none yet"), "PRE-OPERATIONAL", "OPERATIONAL", "STOPPED"])
+    node.nmt = nmt  # type: ignore[attr-defined]
+    d._wait_operational(cast(canopen.RemoteNode, node), 5.0)
+    assert nmt.answers == ["STOPPED"]  # returned on the first OPERATIONAL
+    assert all(0 < x <= 0.5 for x in nmt.timeouts)
+    node.nmt = _Nmt(["PRE-OPERATIONAL"] * 1000)  # type: ignore[attr-defined]
+    with pytest.raises(TimeoutError_) as e:
+        d._wait_operational(cast(canopen.RemoteNode, node), 0.01)
+    assert str(e.value) == "coarse: node 3 not NMT OPERATIONAL within 0.01 s (heartbeat says PRE-OPERATIONAL)"
+    node.nmt = _Nmt([])  # type: ignore[attr-defined]
+    with pytest.raises(TimeoutError_) as e:
+        d._wait_operational(cast(canopen.RemoteNode, node), 0.01)
+    assert str(e.value) == "coarse: node 3 not NMT OPERATIONAL within 0.01 s (no heartbeat)"
