@@ -1,10 +1,13 @@
-"""ODriveDrive against a raw-frame fake axis on python-can's virtual bus."""
+"""ODriveDrive against a raw-frame fake axis on python-can's virtual bus, and without a bus (a stub transport
+and a scripted axis) for the exact texts and frames."""
 
 from __future__ import annotations
 
+import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any, cast
 
 import can
 import pytest
@@ -16,8 +19,8 @@ from rmtc_hil.core.protocol import odrive as od
 from rmtc_hil.edge.drives.base import Drive, DriveState
 from rmtc_hil.edge.drives.factory import build_drive_group
 from rmtc_hil.edge.drives.odrive import ODriveDrive, ODriveOptions, odrive_error_text
-from rmtc_hil.edge.transport import CanTransport
-from rmtc_hil.errors import DriveError, DriveFault, TimeoutError_, ValueRangeError
+from rmtc_hil.edge.transport import CanTransport, FakeClock
+from rmtc_hil.errors import BusError, DriveError, DriveFault, TimeoutError_, ValueRangeError
 
 SCALING = load_scaling(default_scaling_path(DriveFamily.ODRIVE)).axis("coarse")
 
@@ -296,3 +299,299 @@ def test_factory_builds_an_odrive_group(virtual_channel: str) -> None:
         group.close()
         for a in axes:
             a.stop()
+
+
+# ---- without a bus: a stub transport whose receive_until lets a scripted axis answer, and a fake clock
+# that jumps to the deadline when nothing came; every fault reason and error text exactly ---------------
+
+
+class _Transport:
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+        self.handlers: dict[int, Any] = {}
+        self.now_ns = FakeClock(1_000_000_000)
+        self.answer: Callable[[], None] | None = None  #: called on every wait: the axis's frames
+        self.fail: Exception | None = None
+
+    def register(self, arbitration_id: int, handler: Any, *, remote: bool = False) -> None:
+        self.handlers[arbitration_id] = handler
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        if self.fail is not None:
+            raise self.fail
+        self.sent.append((arbitration_id, bytes(data)))
+        return True
+
+    def receive_until(self, deadline_ns: int, done: Callable[[], bool]) -> bool:
+        if self.answer is not None and self.now_ns.t_ns < deadline_ns:  # the axis answers within the wait
+            self.answer()
+        if done():  # an answer takes a millisecond
+            self.now_ns.t_ns = min(max(self.now_ns.t_ns, deadline_ns), self.now_ns.t_ns + 1_000_000)
+            return True
+        self.now_ns.t_ns = max(self.now_ns.t_ns, deadline_ns)
+        return False
+
+    def messages(self, fw: od.OdriveFirmware = od.OdriveFirmware.V0_6) -> list[object]:
+        return [od.decode(a, d, firmware=fw)[1] for a, d in self.sent]
+
+
+_CL = od.AxisState.CLOSED_LOOP_CONTROL
+_IDLE = od.AxisState.IDLE
+_V05 = od.OdriveFirmware.V0_5
+_R06 = "coarse (ODrive node 4, firmware 0.6.x): "
+
+
+def _stub(fw: od.OdriveFirmware = od.OdriveFirmware.V0_6, **opts: Any) -> tuple[ODriveDrive, _Transport]:
+    t = _Transport()
+    return ODriveDrive("coarse", 4, cast(CanTransport, t), SCALING, ODriveOptions(firmware=fw, **opts)), t
+
+
+def _hb(d: ODriveDrive, error: int = 0, state: od.AxisState = _CL, t_ns: int = 7, **flags: bool) -> None:
+    msg: od.OdriveMessage = (od.Heartbeat05(error, state, **flags) if d.firmware is _V05
+                             else od.Heartbeat(error, state, 0, False))
+    arb, data = od.encode(d.node_id, msg, firmware=d.firmware)
+    d.on_frame(arb, data, t_ns)
+
+
+def _answering(d: ODriveDrive, t: _Transport, *beats: dict[str, Any]) -> None:
+    """Each wait, the next heartbeat of ``beats`` (the last one repeats)."""
+    queue = list(beats)
+
+    def answer() -> None:
+        _hb(d, **(queue.pop(0) if len(queue) > 1 else queue[0]))
+
+    t.answer = answer
+
+
+def test_stub_identifiers() -> None:
+    d, t = _stub()
+    assert d.arbitration_ids() == (0x81, 0x89, 0x9C, 0x83) and d.input_torque_id == 0x8E
+    assert sorted(t.handlers) == sorted(d.arbitration_ids())
+    d5, _ = _stub(_V05)
+    assert d5.arbitration_ids() == (0x81, 0x89, 0x83, 0x84, 0x9D) and d5.firmware is _V05
+    assert d.axis_state is None
+    _hb(d, state=_IDLE)
+    assert d.axis_state is _IDLE
+
+
+def test_encoder_estimates_are_a_sample_in_metres() -> None:
+    d, _ = _stub()
+    arb, data = od.encode(4, od.EncoderEstimates(2.5, -1.0))
+    d.on_frame(arb, data, 99)
+    fb = d.read()
+    assert (fb.position_m, fb.velocity_mps, fb.rx_time_ns, fb.sequence) == (0.025, -0.01, 99, 1)
+
+
+def test_heartbeat_faults_by_state() -> None:
+    d, _ = _stub()
+    _hb(d, error=0x10, t_ns=5)  # before configure(): recorded only
+    assert (d.state, d.heartbeat_seq, d.last_heartbeat_ns) == (DriveState.UNCONFIGURED, 1, 5)
+    d._state = DriveState.CONFIGURED
+    _hb(d, state=_IDLE)  # not closed loop, but not ENABLED: fine
+    assert d.state is DriveState.CONFIGURED
+    _hb(d, error=0x01000000, state=_IDLE)
+    assert d.fault_reason == _R06 + "axis error 0x01000000 (WATCHDOG_TIMER_EXPIRED) in IDLE (procedure_result 0)"
+    _hb(d, error=0x10)  # FAULT: the first reason stays
+    assert d.heartbeat_seq == 4 and "WATCHDOG" in (d.fault_reason or "")
+
+
+def test_leaving_closed_loop_while_enabled() -> None:
+    d, _ = _stub()
+    d._state = DriveState.ENABLED
+    _hb(d)
+    assert d.state is DriveState.ENABLED
+    _hb(d, state=_IDLE)
+    assert d.fault_reason == _R06 + "axis left CLOSED_LOOP_CONTROL: IDLE (procedure_result 0)"
+
+
+@pytest.mark.parametrize("flag", ["motor_error_flag", "encoder_error_flag", "controller_error_flag"])
+def test_05_error_flags_are_axis_errors(flag: str) -> None:
+    d, _ = _stub(_V05)
+    d._state = DriveState.ENABLED
+    _hb(d)
+    assert d.state is DriveState.ENABLED
+    flags: dict[str, Any] = {flag: True}
+    _hb(d, **flags)
+    bits = {"motor_error_flag": (1, 0, 0), "encoder_error_flag": (0, 1, 0), "controller_error_flag": (0, 0, 1)}[flag]
+    assert d.fault_reason == ("coarse (ODrive node 4, firmware 0.5.x): axis error 0x00000000 (none) in "
+                              f"CLOSED_LOOP_CONTROL (error flags motor {bits[0]}, encoder {bits[1]}, "
+                              f"controller {bits[2]})")
+
+
+def test_reports_are_kept() -> None:
+    d, _ = _stub()
+    for msg in (od.Torques(0.5, 0.25), od.Error(0x10, 0x20)):
+        arb, data = od.encode(4, msg)
+        d.on_frame(arb, data, 1)
+    assert (d.torques, d.error) == (od.Torques(0.5, 0.25), od.Error(0x10, 0x20))
+    d5, _ = _stub(_V05)
+    for msg5 in (od.MotorErrorReport(1 << 40), od.EncoderErrorReport(4), od.ControllerErrorReport(2)):
+        arb, data = od.encode(4, msg5, firmware=_V05)
+        d5.on_frame(arb, data, 1)
+    assert (d5.motor_error, d5.encoder_error, d5.controller_error) == (
+        od.MotorErrorReport(1 << 40), od.EncoderErrorReport(4), od.ControllerErrorReport(2))
+    assert d5.state is DriveState.UNCONFIGURED and d5.heartbeat is None
+
+
+def test_stub_write_sends_torque_only_when_enabled() -> None:
+    d, t = _stub()
+    d.write(1.0, 0)
+    assert t.sent == []
+    d._state = DriveState.ENABLED
+    d.write(5.0, 0)  # 0.18 N·m/V
+    d.write(-100.0, 0)
+    assert t.sent == [(0x8E, struct.pack("<f", 0.9)), (0x8E, struct.pack("<f", -1.8))]
+    assert d.command_torque_nm == -1.8 and d.commands_clamped == 1
+    d.write(float("inf"), 0)
+    assert t.sent[-1] == (0x8E, bytes(4)) and d.command_torque_nm == 0.0 and d.state is DriveState.FAULT
+    d.write(1.0, 0)
+    assert t.sent[-1] == (0x8E, bytes(4))
+
+
+def test_stop_sends_zero_torque_then_idle() -> None:
+    d, t = _stub()
+    d.command_torque_nm = 1.0
+    d.disable()  # UNCONFIGURED: nothing sent
+    assert t.sent == [] and d.command_torque_nm == 0.0
+    d._state = DriveState.ENABLED
+    d.quick_stop()
+    assert t.messages() == [od.SetInputTorque(0.0), od.SetAxisState(_IDLE)] and d.state is DriveState.DISABLED
+    d._latch_fault("x")
+    d.disable()
+    assert d.state is DriveState.FAULT
+    t.fail = BusError("bus down")
+    d.disable()
+    assert (d.suppressed_errors, d.last_suppressed_error) == (2, "bus down")
+
+
+def test_estop() -> None:
+    d, t = _stub()
+    d.estop()  # UNCONFIGURED: sent, nothing latched
+    assert t.sent == [(0x82, b"")] and d.state is DriveState.UNCONFIGURED
+    d._state = DriveState.ENABLED
+    d.estop()
+    assert d.fault_reason == _R06 + "estop requested by the master"
+
+
+def test_stub_configure() -> None:
+    d, t = _stub()
+    _answering(d, t, {"state": _IDLE})
+    d.configure()
+    assert t.messages() == [od.SetControllerMode(od.ControlMode.TORQUE_CONTROL, od.InputMode.PASSTHROUGH)]
+    assert (d.state, d.fault_reason, d.cleared_at_start) == (DriveState.CONFIGURED, None, None)
+    assert d._supervise_from_ns == t.now_ns.t_ns
+
+
+def test_stub_configure_refuses_or_clears_a_fault_at_start_up() -> None:
+    d, t = _stub(configure_timeout_s=0.5)
+    _answering(d, t, {"error": 0x10, "state": _IDLE})
+    with pytest.raises(DriveFault) as e:
+        d.configure()
+    assert str(e.value) == ("coarse: ODrive node 4 (firmware 0.6.x) reports axis error 0x00000010 (BAD_CONFIG), "
+                            "state IDLE, procedure_result 0 at start-up; not cleared: find the cause, then start "
+                            "with --clear-faults")
+    assert t.sent == [] and d.state is DriveState.UNCONFIGURED
+    d, t = _stub(configure_timeout_s=0.5)
+    _answering(d, t, {"error": 0x10, "state": _IDLE}, {"error": 0x10, "state": _IDLE}, {"state": _IDLE})
+    d.configure(clear_faults=True)
+    assert t.messages() == [od.ClearErrors(), od.SetControllerMode(od.ControlMode.TORQUE_CONTROL,
+                                                                   od.InputMode.PASSTHROUGH)]
+    assert d.cleared_at_start == "axis error 0x00000010 (BAD_CONFIG), state IDLE, procedure_result 0"
+    assert d.state is DriveState.CONFIGURED
+
+
+def test_stub_configure_timeouts() -> None:
+    d, t = _stub(configure_timeout_s=0.5)
+    with pytest.raises(TimeoutError_) as e:
+        d.configure()
+    assert str(e.value) == "coarse: ODrive node 4 not ready within 0.5 s (no heartbeat)"
+    d, t = _stub(configure_timeout_s=0.5)
+    beats: list[dict[str, Any]] = [{"error": 0x10, "state": _IDLE}]
+
+    def answer() -> None:  # one unhealthy heartbeat, then silence
+        if beats:
+            _hb(d, **beats.pop())
+
+    t.answer = answer
+    with pytest.raises(TimeoutError_) as e:
+        d.configure(clear_faults=True)
+    assert str(e.value) == ("coarse: ODrive node 4 not ready within 0.5 s (axis_error 0x00000010 (BAD_CONFIG), "
+                            "procedure_result 0)")
+
+
+def test_stub_enable() -> None:
+    d, t = _stub()
+    with pytest.raises(DriveError) as e:
+        d.enable()
+    assert str(e.value) == "coarse: enable() before configure()"
+    d._state = DriveState.CONFIGURED
+    _answering(d, t, {"state": _IDLE}, {"state": _CL})
+    d.enable(1.0)
+    assert t.messages() == [od.SetAxisState(_CL), od.SetInputTorque(0.0), od.SetInputTorque(0.0)]
+    assert (d.state, d.fault_reason) == (DriveState.ENABLED, None)
+    t.sent.clear()
+    d.enable(1.0)  # ENABLED already: nothing sent
+    assert t.sent == []
+
+
+def test_stub_enable_refusals() -> None:
+    d, t = _stub()
+    d._state = DriveState.CONFIGURED
+    _answering(d, t, {"error": 0x20, "state": _IDLE})
+    with pytest.raises(DriveFault) as e:
+        d.enable(1.0)
+    assert str(e.value) == ("coarse: ODrive node 4 (firmware 0.6.x) refused CLOSED_LOOP_CONTROL: axis error "
+                            "0x00000020 (DRV_FAULT), state IDLE, procedure_result 0")
+    d, t = _stub()
+    d._state = DriveState.CONFIGURED
+    _answering(d, t, {"state": _IDLE})
+    with pytest.raises(TimeoutError_) as e2:
+        d.enable(0.05)
+    assert str(e2.value) == ("coarse: ODrive node 4 not CLOSED_LOOP_CONTROL within 0.05 s: stuck in IDLE, "
+                             "procedure_result 0")
+    d, t = _stub()
+    d._state = DriveState.CONFIGURED
+    with pytest.raises(TimeoutError_) as e2:
+        d.enable(0.05)
+    assert str(e2.value) == ("coarse: ODrive node 4 not CLOSED_LOOP_CONTROL within 0.05 s: stuck in unknown "
+                             "(no heartbeat)")
+
+
+def test_stub_enable_of_a_latched_fault() -> None:
+    d, t = _stub()
+    d._state = DriveState.ENABLED
+    d._latch_fault("estop requested by the master")
+    with pytest.raises(DriveFault) as e:
+        d.enable(1.0)
+    assert str(e.value) == ("coarse: ODrive node 4 is faulted (" + _R06 + "estop requested by the master); not "
+                            "cleared: `rmtc-hil ctl clear` first")
+    assert t.sent == []
+    _answering(d, t, {"state": _IDLE}, {"state": _CL})
+    d.enable(1.0, clear_faults=True)
+    assert t.messages()[:2] == [od.ClearErrors(), od.SetAxisState(_CL)] and d.state is DriveState.ENABLED
+
+
+def test_stub_clear_fault() -> None:
+    d, t = _stub()
+    d.clear_fault()  # not faulted: nothing
+    assert t.sent == []
+    d._state = DriveState.ENABLED
+    d._latch_fault("x")
+    _answering(d, t, {"error": 0x10, "state": _IDLE}, {"state": _IDLE})
+    d.clear_fault(1.0)
+    assert t.messages() == [od.ClearErrors()] and (d.state, d.fault_reason) == (DriveState.DISABLED, None)
+    d5, t5 = _stub(_V05)
+    d5._state = DriveState.ENABLED
+    d5._latch_fault("x")
+    _answering(d5, t5, {"state": _IDLE, "encoder_error_flag": True})
+    with pytest.raises(TimeoutError_) as e:
+        d5.clear_fault(0.05)
+    assert t5.sent == [(0x98, b"")]  # 0.5.x Clear_Errors: no data
+    assert str(e.value) == ("coarse: ODrive node 4 (firmware 0.5.x) fault not cleared in 0.05 s (axis_error "
+                            "0x00000000 (none), error flags motor 0, encoder 1, controller 0)")
+    d6, _ = _stub()
+    d6._state = DriveState.ENABLED
+    d6._latch_fault("x")
+    with pytest.raises(TimeoutError_) as e:
+        d6.clear_fault(0.05)
+    assert str(e.value) == "coarse: ODrive node 4 (firmware 0.6.x) fault not cleared in 0.05 s (no heartbeat)"
