@@ -100,6 +100,12 @@ def test_configure_in_one_sdo_session(clear: bool) -> None:
     assert log == [("configure", "coarse", clear), ("configure", "fine", clear)]
 
 
+def test_configure_refuses_faults_by_default() -> None:
+    g, log, _ = _group(master=True)
+    g.configure()
+    assert log[1:3] == [("configure", "coarse", False), ("configure", "fine", False)]
+
+
 def test_enable_uses_the_config_timeout_unless_given() -> None:
     g, log, _ = _group(master=False, enable_timeout_s=2.5)
     g.enable()
@@ -133,6 +139,8 @@ def test_lookup_sequences_and_freshness() -> None:
     assert not done()  # every drive must have a new sample
     drives[1].seq = 10
     assert done()
+    with pytest.raises(ValueError):  # one sequence per drive, or it is a bug
+        g.all_fresh([4])()
 
 
 def test_any_fault_and_close() -> None:
@@ -213,20 +221,20 @@ def test_build_drive_group_closes_the_bus_when_building_fails(monkeypatch: pytes
     got: list[Any] = []
 
     def fake_transport(cfg: DrivesConfig, now_ns: Any) -> _StubTransport:
-        got.append(now_ns)
+        got.append((cfg, now_ns))
         return t
 
     monkeypatch.setattr(factory, "build_transport", fake_transport)
 
     def broken(cfg: DrivesConfig, transport: CanTransport) -> factory.DriveGroup:
-        raise BusError("no such node")
+        raise BusError(f"no such node on {cfg.protocol.value}")
 
     monkeypatch.setattr(factory, "build_drives", broken)
     cfg = DrivesConfig(protocol=DriveProtocol.ODRIVE, axes=AXES)
     clock = FakeClock(0)
-    with pytest.raises(BusError, match="no such node"):
+    with pytest.raises(BusError, match=r"^no such node on odrive$"):
         factory.build_drive_group(cfg, now_ns=clock)
-    assert t.closed == 1 and got == [clock]
-    monkeypatch.setattr(factory, "build_drives", lambda cfg, transport: ("group", transport))
-    assert factory.build_drive_group(cfg, now_ns=clock) == ("group", t)
+    assert t.closed == 1 and got == [(cfg, clock)]
+    monkeypatch.setattr(factory, "build_drives", lambda cfg, transport: (cfg, transport))
+    assert factory.build_drive_group(cfg, now_ns=clock) == (cfg, t)
     assert t.closed == 1  # not closed on success

@@ -385,8 +385,18 @@ _ERRORS: list[tuple[str, object, type[Exception], str]] = [
      "ODrive firmware '0.6' is not one of '0.5', '0.6' (an OdriveFirmware)"),
     ("node 64", lambda: o.check_node_id(64), ValueRangeError, "ODrive node id 64 outside 0..63"),
     ("node True", lambda: o.check_node_id(True), ValueRangeError, "ODrive node id True outside 0..63"),
+    ("firmware unhashable", lambda: o.firmware_spec(["0.6"]), ValueRangeError,  # type: ignore[arg-type]
+     "ODrive firmware ['0.6'] is not one of '0.5', '0.6' (an OdriveFirmware)"),
     ("12-bit id", lambda: o.split_arbitration_id(0x800), UnknownFrameError,
      "arbitration id 2048 is not an 11-bit identifier"),
+    ("id 0", lambda: o.split_arbitration_id(0x000), UnknownFrameError,
+     "arbitration id 0x000: command 0x00 not in the ODrive 0.6.x table"),
+    ("id 0x7FF", lambda: o.split_arbitration_id(0x7FF), UnknownFrameError,
+     "arbitration id 0x7FF: command 0x1F not in the ODrive 0.6.x table"),
+    ("axis_state u8", lambda: o.encode_payload(o.Heartbeat(0, 256, 0, False)), ValueRangeError,  # type: ignore
+     "axis_state 256 is not a u8"),
+    ("0.5 axis_state u8", lambda: o.encode_payload(o.Heartbeat05(0, 256), firmware=_V05),  # type: ignore
+     ValueRangeError, "axis_state 256 is not a u8"),
     ("command 0.6", lambda: o.split_arbitration_id(0x00C), UnknownFrameError,
      "arbitration id 0x00C: command 0x0C not in the ODrive 0.6.x table"),
     ("command 0.5", lambda: o.split_arbitration_id(0x01C, firmware=_V05), UnknownFrameError,
@@ -499,6 +509,9 @@ def test_float32_bounds_are_inclusive() -> None:
     buf = bytearray(4)
     o.pack_set_input_torque_into(buf, -1.5, 1.5)
     assert o.unpack_set_input_torque(bytes(buf)) == -1.5
+    for x in (big, -big):
+        assert o.unpack_set_input_torque(struct.pack("<f", x)) == x
+        assert o.decode_payload(o.CommandId.GET_TORQUES, struct.pack("<ff", x, -x)) == o.Torques(x, -x)
 
 
 def test_unsigned_bounds_are_inclusive() -> None:
