@@ -582,7 +582,8 @@ def test_master_sync_counter_wraps_at_240() -> None:
     assert m.heartbeat_cob == 0x77F and m.node_id == 0x7F and m.heartbeat_period_ns == 50_000_000
 
 
-@pytest.mark.parametrize(("s", "ms"), [(0.05, 50), (0.2, 200), (0.0004, 1), (0.0016, 2), (1e-9, 1)])
+@pytest.mark.parametrize(("s", "ms"), [(0.05, 50), (0.2, 200), (0.0004, 1), (0.0016, 2), (1e-9, 1), (1.0, 1000),
+                                       (2.5, 2500)])
 def test_ms(s: float, ms: int) -> None:
     assert drv._ms(s) == ms
 
@@ -740,3 +741,471 @@ def test_wait_operational() -> None:
     with pytest.raises(TimeoutError_) as e:
         d._wait_operational(cast(canopen.RemoteNode, node), 0.01)
     assert str(e.value) == "coarse: node 3 not NMT OPERATIONAL within 0.01 s (no heartbeat)"
+
+
+# ---- the 402 state machine walk, the fault reset and the start-up, against a scripted node ------------
+
+
+class _Node402:
+    """A CiA 402 node behind the stub transport: on each wait it applies the last RPDO1's controlword
+    (CiA 402 drive-side transitions), then answers the SYNC with TPDO1 and (``heartbeat``) a heartbeat."""
+
+    def __init__(self, state: co.Cia402State = co.Cia402State.SWITCH_ON_DISABLED) -> None:
+        self.state = state
+        self.prev_cw = 0
+        self.refuse = False  #: ignore every command
+        self.stuck_fault = False  #: a fault reset does not clear the fault
+        self.tpdo = True
+        self.heartbeat = True
+        self.statusword: int | None = None  #: report this instead of the state's statusword
+        self.heartbeat_age_ns = 0  #: stamp the heartbeat this long before the answer
+
+
+class _Stub402(_Transport):
+    def __init__(self, node: _Node402, answer_ns: int = 1_000_000) -> None:
+        super().__init__()
+        self.node = node
+        self.drive: Cia402Drive | None = None
+        self.answer_ns = answer_ns
+        self.deadlines: list[int] = []
+        self.now_ns.t_ns = 1_000_000_000
+
+    def poll(self, max_frames: int = 64) -> int:
+        return 0
+
+    def rpdo_cws(self) -> list[int]:
+        return [co.decode_rpdo1(d)[0] for a, d in self.sent if a == 0x203]
+
+    def receive_until(self, deadline_ns: int, done: Any) -> bool:
+        self.deadlines.append(deadline_ns - self.now_ns.t_ns)
+        n, d = self.node, self.drive
+        assert d is not None
+        if self.now_ns.t_ns < deadline_ns:
+            cws = self.rpdo_cws()
+            if cws and not n.refuse:
+                cw = cws[-1]
+                if n.state is co.Cia402State.FAULT and n.stuck_fault:
+                    pass
+                else:
+                    n.state, _ = co.drive_transition(n.state, cw, n.prev_cw)
+                n.prev_cw = cw
+            if n.tpdo:
+                sw = n.statusword if n.statusword is not None else co.statusword_for_state(n.state)
+                d.on_frame(0x183, co.encode_tpdo1(sw, 0), self.now_ns.t_ns)
+            if n.heartbeat:
+                d.on_frame(0x703, b"\x05", self.now_ns.t_ns - n.heartbeat_age_ns)
+        if done():
+            self.now_ns.t_ns = min(max(self.now_ns.t_ns, deadline_ns), self.now_ns.t_ns + self.answer_ns)
+            return True
+        self.now_ns.t_ns = max(self.now_ns.t_ns, deadline_ns)
+        return False
+
+
+def _rig402(state: co.Cia402State = co.Cia402State.SWITCH_ON_DISABLED, answer_ns: int = 1_000_000,
+            **opts: Any) -> tuple[Cia402Drive, _Stub402, _Node402]:
+    node = _Node402(state)
+    t = _Stub402(node, answer_ns)
+    tr = cast(CanTransport, t)
+    d = Cia402Drive("coarse", 3, tr, SCALING, Cia402Master(tr), Cia402Options(**opts))
+    t.drive = d
+    d._state = DriveState.CONFIGURED
+    return d, t, node
+
+
+def test_enable_walks_from_switch_on_disabled() -> None:
+    d, t, _ = _rig402()
+    d.enable()
+    assert t.rpdo_cws() == [0x00, 0x06, 0x07, 0x0F]  # the first step only fetches a fresh status word
+    assert all(co.decode_rpdo1(data)[1] == 0 for a, data in t.sent if a == 0x203)  # zero torque throughout
+    assert t.sent.count((0x080, b"")) == 4  # a SYNC after each RPDO
+    assert (d.state, d.fault_reason, d.last_emcy, d._controlword) == (DriveState.ENABLED, None, None, 0x0F)
+
+
+def test_enable_does_not_trust_a_stale_statusword() -> None:
+    d, t, _ = _rig402()
+    d.statusword = SW_ENABLED  # from before a disable(): the node is SWITCH_ON_DISABLED now
+    d.enable()
+    assert t.rpdo_cws() == [0x00, 0x06, 0x07, 0x0F]
+
+
+def test_enable_step_waits_two_cycles_at_least_5_ms() -> None:
+    d, t, _ = _rig402()
+    d.enable(10.0)
+    assert t.deadlines[0] == 5_000_000
+    d, t, _ = _rig402(cycle_period_s=0.01)
+    d.enable(10.0)
+    assert t.deadlines[0] == 20_000_000
+    d, t, _ = _rig402(cycle_period_s=1.0)
+    d.enable(10.0)
+    assert t.deadlines[0] == 2_000_000_000
+    d, t, node = _rig402(cycle_period_s=5.0)  # the step outlasts the timeout: the deadline rules
+    node.refuse = True
+    with pytest.raises(TimeoutError_):
+        d.enable()
+    assert t.deadlines[0] == 1_000_000_000  # enable()'s default timeout: 1 s
+
+
+def test_enable_resets_a_fault_that_arose_during_start_up() -> None:
+    d, t, _ = _rig402(co.Cia402State.FAULT)
+    d.enable(1.0)
+    assert t.rpdo_cws() == [0x00, 0x80, 0x06, 0x07, 0x0F]
+    assert d.cleared_at_start is None and d.state is DriveState.ENABLED
+
+
+def test_enable_refuses_a_fault_found_at_configure() -> None:
+    d, t, _ = _rig402(co.Cia402State.FAULT)
+    d._fault_before_start = "statusword 0x0208"
+    with pytest.raises(DriveFault) as e:
+        d.enable(1.0)
+    assert str(e.value) == ("coarse (node 3): in FAULT before start-up (statusword 0x0208); not cleared: find the "
+                            "cause, then start with --clear-faults (or `rmtc-hil ctl clear` on a running daemon)")
+    assert t.rpdo_cws() == [0x00]
+    d.enable(1.0, clear_faults=True)
+    assert d.cleared_at_start == "statusword 0x0208" and d.state is DriveState.ENABLED
+
+
+def test_enable_clears_when_told_and_records_it() -> None:
+    d, t, _ = _rig402(co.Cia402State.FAULT)
+    d.enable(1.0, clear_faults=True)
+    assert d.cleared_at_start == "statusword 0x0208" and t.rpdo_cws()[:2] == [0x00, 0x80]
+
+
+def test_enable_gives_up_after_one_reset() -> None:
+    d, t, node = _rig402(co.Cia402State.FAULT)
+    node.stuck_fault = True
+    with pytest.raises(DriveFault) as e:
+        d.enable(1.0)
+    assert str(e.value) == "coarse (node 3): still in FAULT after a fault reset (statusword 0x0208)"
+    assert t.rpdo_cws() == [0x00, 0x80, 0x00]
+
+
+@pytest.mark.parametrize(("setup", "text"), [
+    ("refuse", "stuck in SWITCH_ON_DISABLED (NMT OPERATIONAL)"),
+    ("silent", "stuck in no statusword yet (NMT unknown)"),
+    ("refuse after reset", "stuck in SWITCH_ON_DISABLED (NMT OPERATIONAL, after a fault reset)"),
+])
+def test_enable_timeout_texts(setup: str, text: str) -> None:
+    d, _, node = _rig402(co.Cia402State.FAULT if setup == "refuse after reset" else co.Cia402State.SWITCH_ON_DISABLED)
+    if setup == "silent":
+        node.tpdo = node.heartbeat = False
+    if setup == "refuse after reset":
+        orig = d._step  # the node leaves FAULT on the reset edge, then ignores everything
+
+        def step(cw: int, deadline_ns: int) -> bool:
+            ok = orig(cw, deadline_ns)
+            if node.state is co.Cia402State.SWITCH_ON_DISABLED:
+                node.refuse = True
+            return ok
+
+        d._step = step  # type: ignore[method-assign, assignment]
+    else:
+        node.refuse = True
+    with pytest.raises(TimeoutError_) as e:
+        d.enable(0.05)
+    assert str(e.value) == f"coarse (node 3): not OPERATION_ENABLED within 0.05 s: {text}"
+
+
+def test_enable_again_after_a_latched_fault() -> None:
+    d, t, node = _rig402()
+    d.enable()
+    d.write(0.5, 0)
+    node.state = co.Cia402State.FAULT
+    d.on_frame(0x183, co.encode_tpdo1(SW_FAULT, 0), 0)
+    assert d.state is DriveState.FAULT
+    t.sent.clear()
+    d.enable(1.0, clear_faults=True)
+    assert t.rpdo_cws()[:2] == [0x0F, 0x80]  # the first step repeats the last controlword
+    assert (d.state, d.fault_reason) == (DriveState.ENABLED, None)
+
+
+def test_a_fresh_drive_holds_the_power_stage_off() -> None:
+    d, t, _ = _rig402()
+    assert d.command_permille == 0
+    d.write(1.0, 0)  # CONFIGURED: zero torque, controlword 0
+    assert t.rpdo_cws() == [0x00] and co.decode_rpdo1(t.sent[-1][1]) == (0, 0)
+    d2 = Cia402Drive("x", 4, cast(CanTransport, _Transport()), SCALING, d.master, now_ns=lambda: 42)
+    assert d2.now_ns() == 42
+
+
+def test_write_rounds_the_per_mille() -> None:
+    d, t, _ = _rig402()
+    d.enable()
+    d.write(5.0, 0)  # 5 V · 0.1911 N·m/V / 0.637 N·m = 1500 ‰
+    assert co.decode_rpdo1(t.sent[-1][1]) == (0x0F, 1500) and d.command_permille == 1500
+
+
+def test_clear_fault_resets_on_an_edge_and_waits_for_a_fresh_status() -> None:
+    d, t, _ = _rig402(co.Cia402State.FAULT)
+    d.clear_fault()  # not faulted: nothing
+    assert t.sent == []
+    d._state = DriveState.ENABLED
+    d.on_frame(0x183, co.encode_tpdo1(SW_FAULT, 0), 0)  # latched, the cached status says FAULT
+    d.last_emcy = co.Emcy(0x2310, 3)
+    d.clear_fault()
+    assert t.rpdo_cws() == [0x80]  # the cached FAULT: the reset edge at once
+    assert (d.state, d.fault_reason, d.last_emcy, d._hold_controlword) == (DriveState.DISABLED, None, None, 0)
+    d.write(1.0, 0)
+    assert co.decode_rpdo1(t.sent[-1][1]) == (0x00, 0)
+
+
+def test_clear_fault_of_a_latch_the_status_does_not_show() -> None:
+    d, t, _ = _rig402(co.Cia402State.OPERATION_ENABLED)
+    d._state = DriveState.ENABLED
+    d.on_frame(0x183, co.encode_tpdo1(SW_ENABLED, 0), 0)
+    d.on_frame(0x83, co.encode_emcy(0x2310, 3), 0)  # EMCY latched it; the status word is fine
+    d.on_frame(0x703, b"\x05", t.now_ns.t_ns)
+    d.clear_fault()
+    assert t.rpdo_cws() == [0x00]  # one step for a status word sent after the clear began
+    assert d.state is DriveState.DISABLED
+
+
+def test_clear_fault_toggles_bit_7_while_the_fault_stays() -> None:
+    d, t, node = _rig402(co.Cia402State.FAULT)
+    node.stuck_fault = True
+    d._state = DriveState.ENABLED
+    d._latch_fault("x")
+    d.on_frame(0x183, co.encode_tpdo1(SW_FAULT, 0), 0)
+    with pytest.raises(TimeoutError_) as e:
+        d.clear_fault(0.01)
+    assert str(e.value) == "coarse (node 3): fault not cleared within 0.01 s: FAULT, heartbeat ok"
+    cws = t.rpdo_cws()
+    assert cws[:4] == [0x80, 0x00, 0x80, 0x00] and set(cws) == {0x00, 0x80}
+
+
+def test_clear_fault_needs_a_heartbeat() -> None:
+    d, t, node = _rig402(co.Cia402State.FAULT)
+    node.heartbeat = False
+    d._state = DriveState.ENABLED
+    d._latch_fault("x")
+    d.on_frame(0x183, co.encode_tpdo1(SW_FAULT, 0), 0)
+    with pytest.raises(TimeoutError_) as e:
+        d.clear_fault(0.01)
+    assert str(e.value) == "coarse (node 3): fault not cleared within 0.01 s: SWITCH_ON_DISABLED, heartbeat missing"
+    assert t.rpdo_cws()[0] == 0x80 and set(t.rpdo_cws()[1:]) == {0x00}  # out of FAULT: no more resets
+
+
+def test_clear_fault_with_an_invalid_statusword_sends_no_reset() -> None:
+    d, t, node = _rig402(co.Cia402State.FAULT)
+    d._state = DriveState.ENABLED
+    d._latch_fault("x")
+    d.on_frame(0x183, co.encode_tpdo1(SW_FAULT, 0), 0)
+    node.statusword = 0x0201
+    with pytest.raises(TimeoutError_) as e:
+        d.clear_fault(0.01)
+    assert str(e.value) == ("coarse (node 3): fault not cleared within 0.01 s: invalid statusword 0x0201, "
+                            "heartbeat ok")
+    assert t.rpdo_cws()[0] == 0x80 and set(t.rpdo_cws()[1:]) == {0x00}
+
+
+def test_clear_fault_heartbeat_age_on_its_boundary() -> None:
+    """A heartbeat exactly heartbeat_timeout_s old is still fresh; one nanosecond older is not."""
+    for answer_ns, cleared in ((0, True), (1, False)):  # the check runs answer_ns after the heartbeat's stamp
+        d, _t, node = _rig402(co.Cia402State.FAULT, answer_ns=answer_ns, heartbeat_timeout_s=1.0)
+        node.heartbeat_age_ns = 1_000_000_000
+        d._state = DriveState.ENABLED
+        d._latch_fault("x")
+        d.on_frame(0x183, co.encode_tpdo1(SW_FAULT, 0), 0)
+        if cleared:
+            d.clear_fault(1.0)
+            assert d.state is DriveState.DISABLED
+        else:
+            with pytest.raises(TimeoutError_, match="SWITCH_ON_DISABLED, heartbeat missing"):
+                d.clear_fault(1e-6)
+
+
+def test_clear_fault_deadline() -> None:
+    d, t, node = _rig402(co.Cia402State.FAULT, cycle_period_s=5.0)
+    node.stuck_fault = True
+    d._state = DriveState.ENABLED
+    d._latch_fault("x")
+    with pytest.raises(TimeoutError_) as e:
+        d.clear_fault()
+    assert t.deadlines[0] == 1_000_000_000 and "within 1.0 s" in str(e.value)
+
+
+class _Network:
+    def __init__(self) -> None:
+        self.periodic: list[tuple[int, bytes, float]] = []
+        self.stopped = 0
+        self.disconnected = 0
+        self.nodes: dict[int, Any] = {}
+
+    def send_periodic(self, cob: int, data: bytes, period: float) -> Any:
+        self.periodic.append((cob, bytes(data), period))
+        net = self
+
+        class _Task:
+            def stop(self) -> None:
+                net.stopped += 1
+
+        return _Task()
+
+    def disconnect(self) -> None:
+        self.disconnected += 1
+
+    def add_node(self, node: Any) -> None:
+        self.nodes[node.id] = node
+
+
+def test_sdo_session_is_reentrant_and_produces_the_master_heartbeat() -> None:
+    t = _Transport()
+    net = _Network()
+    opened: list[int] = []
+
+    def factory() -> canopen.Network:
+        opened.append(1)
+        return cast(canopen.Network, net)
+
+    m = Cia402Master(cast(CanTransport, t), node_id=0x70, heartbeat_period_s=0.5, network_factory=factory)
+    m.tick(0)
+    with m.sdo_session() as a:
+        with m.sdo_session() as b:
+            assert a is b and m._session_depth == 2
+        assert m._session_depth == 1 and net.stopped == 0
+    assert opened == [1] and net.periodic == [(0x770, b"\x05", 0.5)]
+    assert (net.stopped, net.disconnected, m._session, m._session_depth, m._next_heartbeat_ns) == (1, 1, None, 0, None)
+
+
+def test_sdo_session_that_cannot_open_is_a_bus_error() -> None:
+    def factory() -> canopen.Network:
+        raise OSError("no such device")
+
+    m = Cia402Master(cast(CanTransport, _Transport()), network_factory=factory)
+    with pytest.raises(BusError) as e, m.sdo_session():
+        pass
+    assert str(e.value) == "cannot open the CANopen SDO session: no such device"
+
+
+def test_master_heartbeat_period_in_ns() -> None:
+    assert Cia402Master(cast(CanTransport, _Transport()), heartbeat_period_s=1.0).heartbeat_period_ns == 10**9
+
+
+def test_configure_drains_then_supervises_from_now(monkeypatch: pytest.MonkeyPatch) -> None:
+    d, t, _ = _rig402()
+    d._state = DriveState.UNCONFIGURED
+    d.master._network_factory = lambda: cast(canopen.Network, _Network())
+    polls = [3, 1, 0]
+    monkeypatch.setattr(t, "poll", lambda n=64: polls.pop(0), raising=False)
+    seen: list[Any] = []
+    monkeypatch.setattr(d, "_configure", lambda network: seen.append(network))
+    d._fault_reason = "old"
+    t.now_ns.t_ns = 123
+    d.configure()
+    assert polls == [] and len(seen) == 1
+    assert (d.state, d.fault_reason, d._supervise_from_ns) == (DriveState.CONFIGURED, None, 123)
+
+
+# ---- _configure on a stub canopen node ----------------------------------------------------------------
+
+
+class _CoNode:
+    def __init__(self, node_id: int, eds: str) -> None:
+        self.id = node_id
+        self.eds = eds
+        self.values: dict[tuple[int, int], bytes] = {
+            (0x1000, 0): co.encode_value(co.DataType.UNSIGNED32, 0x00020192),
+            (0x6041, 0): co.encode_value(co.DataType.UNSIGNED16, 0x0250),
+            (0x6076, 0): co.encode_value(co.DataType.UNSIGNED32, 637),
+            (0x6061, 0): co.encode_value(co.DataType.INTEGER8, 10),
+        }
+        self.downloads: list[tuple[int, int, bytes]] = []
+        self.commands: list[int] = []
+        node = self
+
+        class _Sdo:
+            RESPONSE_TIMEOUT = 0.3
+
+            def upload(self, index: int, sub: int) -> bytes:
+                return node.values[(index, sub)]
+
+            def download(self, index: int, sub: int, data: bytes) -> None:
+                node.downloads.append((index, sub, bytes(data)))
+
+        class _Nmt:
+            def send_command(self, cmd: int) -> None:
+                node.commands.append(cmd)
+
+            def wait_for_heartbeat(self, timeout: float) -> str:
+                return "OPERATIONAL"
+
+        self.sdo = _Sdo()
+        self.nmt = _Nmt()
+        self.object_dictionary = {**_mapping_od(0x1600, [0x60400010, 0x60710010]),
+                                  **_mapping_od(0x1A00, [0x60410010, 0x60640020])}
+
+    def written(self, index: int, sub: int = 0) -> bytes:
+        return [data for i, s, data in self.downloads if (i, s) == (index, sub)][-1]
+
+
+def _configure_rig(monkeypatch: pytest.MonkeyPatch, **opts: Any) -> tuple[Cia402Drive, _Network, list[_CoNode]]:
+    made: list[_CoNode] = []
+
+    def make(node_id: int, eds: str) -> _CoNode:
+        made.append(_CoNode(node_id, eds))
+        return made[-1]
+
+    monkeypatch.setattr(canopen, "RemoteNode", make)
+    d, _, _ = _rig402(**opts)
+    return d, _Network(), made
+
+
+def test_configure_sequence(monkeypatch: pytest.MonkeyPatch) -> None:
+    d, net, made = _configure_rig(monkeypatch, sdo_timeout_s=0.7, cycle_period_s=1.0)
+    d._configure(cast(canopen.Network, net))
+    node = made[0]
+    assert (node.id, node.eds, node.sdo.RESPONSE_TIMEOUT) == (3, str(d.options.eds_path), 0.7)
+    assert node.commands == [0x80, 0x01]  # pre-operational first, start last
+    assert node.written(0x1006) == co.encode_value(co.DataType.UNSIGNED32, 1_000_000)  # µs
+    assert node.written(0x6060) == b"\x0a"
+    assert net.nodes == {}  # the node is taken off the network again
+    assert d._fault_before_start is None  # 0x0250: SWITCH_ON_DISABLED
+
+
+def test_configure_notes_a_fault_it_finds(monkeypatch: pytest.MonkeyPatch) -> None:
+    d, net, _made = _configure_rig(monkeypatch)
+    d.last_emcy = co.Emcy(0x2310, 3)
+    orig = _CoNode.__init__
+
+    def faulted(self: _CoNode, node_id: int, eds: str) -> None:
+        orig(self, node_id, eds)
+        self.values[(0x6041, 0)] = co.encode_value(co.DataType.UNSIGNED16, 0x0208)
+
+    monkeypatch.setattr(_CoNode, "__init__", faulted)
+    d._configure(cast(canopen.Network, net))
+    assert d._fault_before_start == "statusword 0x0208; last EMCY 0x2310 (continuous over-current)"
+
+
+def test_configure_does_not_take_an_invalid_statusword_for_a_fault(monkeypatch: pytest.MonkeyPatch) -> None:
+    d, net, _made = _configure_rig(monkeypatch)
+    orig = _CoNode.__init__
+
+    def invalid(self: _CoNode, node_id: int, eds: str) -> None:
+        orig(self, node_id, eds)
+        self.values[(0x6041, 0)] = co.encode_value(co.DataType.UNSIGNED16, 0x0001)
+
+    monkeypatch.setattr(_CoNode, "__init__", invalid)
+    d._configure(cast(canopen.Network, net))
+    assert d._fault_before_start is None
+
+
+@pytest.mark.parametrize(("key", "value", "text"), [
+    ((0x1000, 0), co.encode_value(co.DataType.UNSIGNED32, 0x00000191),
+     "coarse: node 3 device type 0x00000191 is not a CiA 402 drive"),
+    ((0x6061, 0), co.encode_value(co.DataType.INTEGER8, 8),
+     "coarse: node 3 0x6061 shows mode 8 after writing 10 (CST)"),
+    ((0x6076, 0), co.encode_value(co.DataType.UNSIGNED32, 500),
+     "coarse: node 3 0x6076 rated torque 500 mN·m, the scaling says 637 mN·m (fix drivers/cia402/scaling.yaml)"),
+])
+def test_configure_refusals(monkeypatch: pytest.MonkeyPatch, key: tuple[int, int], value: bytes, text: str) -> None:
+    d, net, _made = _configure_rig(monkeypatch)
+    orig = _CoNode.__init__
+
+    def patched(self: _CoNode, node_id: int, eds: str) -> None:
+        orig(self, node_id, eds)
+        self.values[key] = value
+
+    monkeypatch.setattr(_CoNode, "__init__", patched)
+    with pytest.raises(DriveError) as e:
+        d._configure(cast(canopen.Network, net))
+    assert str(e.value) == text
+    assert net.nodes == {}
