@@ -871,6 +871,8 @@ def test_pdo_mapping_entries() -> None:
         0x1A00, 1, c.DataType.UNSIGNED32, "TPDO1 mapped object 1")
     assert c.pdo_mapping_entry(c.OD_RPDO1_MAPPING_COUNT, 8) == c.ObjectEntry(
         0x1600, 8, c.DataType.UNSIGNED32, "RPDO1 mapped object 8")
+    own = c.ObjectEntry(0x1A01, 0, c.DataType.UNSIGNED8, "Drive TPDO 2 number of mapped objects")  # a vendor's name
+    assert c.pdo_mapping_entry(own, 3).name == "Drive TPDO 2 mapped object 3"
     for count, i in ((c.OD_TPDO1_MAPPING_COUNT, 0), (c.OD_TPDO1_COB_ID, 1)):  # sub-index 0 / not a mapping count
         with pytest.raises(ValueRangeError):
             c.pdo_mapping_entry(count, i)
