@@ -108,7 +108,9 @@ def test_clamp_keeps_the_limit_itself_and_counts_beyond_it() -> None:
     assert d._clamp(3.5, 10.0, 30.0) == 30.0
     assert d._clamp(-4.0, 10.0, 30.0) == -30.0
     assert d._clamp(1e300, 1e10, 30.0) == 30.0  # x overflows to inf, u does not: clamped, not a fault
-    assert d.commands_clamped == 3
+    assert d._clamp(0.08, 10.0, 0.5) == 0.5  # a limit below 1 unit
+    assert d._clamp(-0.08, 10.0, 0.5) == -0.5
+    assert d.commands_clamped == 5
     assert d.state is DriveState.UNCONFIGURED
 
 
@@ -173,3 +175,24 @@ def test_suppressing_lets_a_bug_through() -> None:
     with pytest.raises(ZeroDivisionError):
         d._suppressing(bug)
     assert d.suppressed_errors == 0
+
+
+def test_supervise_leaves_unconfigured_and_faulted_drives_alone() -> None:
+    d, _ = _drive()
+    d.last_heartbeat_ns = 0  # heartbeats seen before configure()
+    d.supervise(10**12)
+    assert d.state is DriveState.UNCONFIGURED
+    d._state = DriveState.CONFIGURED
+    hooks: list[int] = []
+    d._on_fault = lambda: hooks.append(1)  # type: ignore[method-assign]
+    d.supervise(10**12)
+    d.supervise(2 * 10**12)  # FAULT already: not latched again
+    assert hooks == [1]
+
+
+def test_supervise_text_rounds_to_whole_milliseconds() -> None:
+    d, _ = _drive(timeout_s=0.0015)  # 1.5 ms: rounds to 2
+    d._state = DriveState.ENABLED
+    d.last_heartbeat_ns = 0
+    d.supervise(201_500_000)  # 201.5 ms: rounds (half to even) to 202
+    assert d.fault_reason == "coarse (node 3): heartbeat lost: none for 202 ms (timeout 2 ms)"
