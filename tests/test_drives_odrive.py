@@ -311,6 +311,7 @@ class _Transport:
         self.handlers: dict[int, Any] = {}
         self.now_ns = FakeClock(1_000_000_000)
         self.answer: Callable[[], None] | None = None  #: called on every wait: the axis's frames
+        self.deadlines: list[int] = []  #: each wait's deadline, from the time it began
         self.fail: Exception | None = None
 
     def register(self, arbitration_id: int, handler: Any, *, remote: bool = False) -> None:
@@ -323,6 +324,7 @@ class _Transport:
         return True
 
     def receive_until(self, deadline_ns: int, done: Callable[[], bool]) -> bool:
+        self.deadlines.append(deadline_ns - self.now_ns.t_ns)
         if self.answer is not None and self.now_ns.t_ns < deadline_ns:  # the axis answers within the wait
             self.answer()
         if done():  # an answer takes a millisecond
@@ -445,7 +447,7 @@ def test_stub_write_sends_torque_only_when_enabled() -> None:
     d.write(float("inf"), 0)
     assert t.sent[-1] == (0x8E, bytes(4)) and d.command_torque_nm == 0.0 and d.state is DriveState.FAULT
     d.write(1.0, 0)
-    assert t.sent[-1] == (0x8E, bytes(4))
+    assert t.sent[-1] == (0x8E, bytes(4)) and d.command_torque_nm == 0.0
 
 
 def test_stop_sends_zero_torque_then_idle() -> None:
@@ -480,6 +482,7 @@ def test_stub_configure() -> None:
     assert t.messages() == [od.SetControllerMode(od.ControlMode.TORQUE_CONTROL, od.InputMode.PASSTHROUGH)]
     assert (d.state, d.fault_reason, d.cleared_at_start) == (DriveState.CONFIGURED, None, None)
     assert d._supervise_from_ns == t.now_ns.t_ns
+    assert t.deadlines[0] == 2_000_000_000  # configure_timeout_s, default 2 s
 
 
 def test_stub_configure_refuses_or_clears_a_fault_at_start_up() -> None:
@@ -494,6 +497,7 @@ def test_stub_configure_refuses_or_clears_a_fault_at_start_up() -> None:
     d, t = _stub(configure_timeout_s=0.5)
     _answering(d, t, {"error": 0x10, "state": _IDLE}, {"error": 0x10, "state": _IDLE}, {"state": _IDLE})
     d.configure(clear_faults=True)
+    assert d.heartbeat_seq == 3  # waited past the second, still unhealthy, heartbeat
     assert t.messages() == [od.ClearErrors(), od.SetControllerMode(od.ControlMode.TORQUE_CONTROL,
                                                                    od.InputMode.PASSTHROUGH)]
     assert d.cleared_at_start == "axis error 0x00000010 (BAD_CONFIG), state IDLE, procedure_result 0"
@@ -595,3 +599,44 @@ def test_stub_clear_fault() -> None:
     with pytest.raises(TimeoutError_) as e:
         d6.clear_fault(0.05)
     assert str(e.value) == "coarse: ODrive node 4 (firmware 0.6.x) fault not cleared in 0.05 s (no heartbeat)"
+
+
+def test_stub_initial_values() -> None:
+    t = _Transport()
+    d = ODriveDrive("coarse", 4, cast(CanTransport, t), SCALING, now_ns=lambda: 42)
+    assert d.now_ns() == 42 and d.scaling is SCALING
+    assert (d.torques, d.error, d.motor_error, d.encoder_error, d.controller_error, d.heartbeat) == (None,) * 6
+    assert d.command_torque_nm == 0.0
+    assert d.read().velocity_mps == 0.0  # an ODrive reports a velocity: 0 before the first estimate
+
+
+def test_stub_enable_waits_for_a_fresh_heartbeat() -> None:
+    d, t = _stub()
+    d._state = DriveState.CONFIGURED
+    _hb(d, state=_CL)  # stale: from before the last disable()
+    _answering(d, t, {"state": _IDLE}, {"state": _CL})
+    d.enable(1.0)
+    assert t.messages() == [od.SetAxisState(_CL), od.SetInputTorque(0.0), od.SetInputTorque(0.0)]
+
+
+def test_stub_enable_wait_lengths() -> None:
+    for cycle, first in ((0.001, 5_000_000), (0.01, 20_000_000), (1.0, 2_000_000_000)):
+        d, t = _stub(cycle_period_s=cycle)
+        d._state = DriveState.CONFIGURED
+        _answering(d, t, {"state": _CL})
+        d.enable(10.0)
+        assert t.deadlines == [first]
+    d, t = _stub(cycle_period_s=5.0)  # the step outlasts the timeout: the deadline rules
+    d._state = DriveState.CONFIGURED
+    with pytest.raises(TimeoutError_) as e:
+        d.enable()
+    assert t.deadlines[0] == 1_000_000_000 and "within 1.0 s" in str(e.value)  # default timeout 1 s
+
+
+def test_stub_clear_fault_default_timeout() -> None:
+    d, t = _stub()
+    d._state = DriveState.ENABLED
+    d._latch_fault("x")
+    with pytest.raises(TimeoutError_) as e:
+        d.clear_fault()
+    assert t.deadlines == [1_000_000_000] and "in 1.0 s" in str(e.value)
