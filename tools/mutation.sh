@@ -2,6 +2,7 @@
 # Mutation testing of one module (or one package directory) with mutmut 3.
 #
 #   tools/mutation.sh MODULE_PATH [TEST_FILE...]
+#   tools/mutation.sh --show MODULE_PATH [ID...]     # the last run's diffs (no ID: every survivor)
 #   tools/mutation.sh rmtc_hil/core/safety.py
 #   tools/mutation.sh rmtc_hil/core/protocol/cia402.py tests/test_protocol_cia402.py
 #   tools/mutation.sh rmtc_hil/edge/drives            # every .py file under the directory
@@ -9,49 +10,40 @@
 # Only MODULE_PATH is mutated; the tests run are TEST_FILE... or, without them, the module's
 # default subset from the table below (fast files that exercise it directly). It prints
 # killed / total, the score, and every mutant that was not killed by its mutmut id (their diffs:
-# `tools/mutation.sh --show [ID...]`, after the run). Timeouts count as killed (the mutant made the tests hang, so it
-# was detected) and are listed; "suspicious" and "no tests" count as not killed.
+# `tools/mutation.sh --show MODULE_PATH [ID...]`). Timeouts count as killed (the mutant made the
+# tests hang, so it was detected) and are listed; "suspicious" and "no tests" count as not killed.
 #
 # Everything is written under one scratch directory, $MUTATION_DIR (default .mutation/ at the
-# repository root, gitignored): a copy of the checkout is taken there (work/, so an edit made
-# while it runs does not leak into the run), mutmut writes its mutants/ inside that copy, and the
-# summary goes to $MUTATION_DIR/<module>.txt. Each run starts from a fresh copy.
+# repository root, gitignored), in a folder per module ($MUTATION_DIR/core.safety/ for
+# rmtc_hil/core/safety.py): a copy of the checkout (work/, so an edit made while it runs does not
+# leak into the run; mutmut writes its mutants/ inside it), mutmut's log (run.log), every mutant's
+# status (results.txt) and the summary (summary.txt). Each run starts from a fresh copy.
 #
 # mutmut runs ONE worker (--max-children 1, override with MUTATION_CHILDREN): the machines this
-# runs on are shared. Needs mutmut >= 3.10 in $PYTHON's environment (pip install -e '.[mutation]').
+# runs on are shared. Needs mutmut >= 3.10 (pip install -e '.[mutation]') in $PYTHON, default
+# $VENV/bin/python (VENV default .venv, as for tools/test.sh), else python3 on the PATH.
 set -euo pipefail
 
+usage() { sed -n '2,24p' "$0" | grep -v '^set ' | sed 's/^# \{0,1\}//'; exit 2; }
+[ $# -ge 1 ] || usage
+case "$1" in -h|--help) usage ;; esac
+
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
-PYTHON=${PYTHON:-}
-if [ -z "$PYTHON" ]; then
-  for cand in "$ROOT/.venv/bin/python" "$ROOT/../main/.venv/bin/python" "$(command -v python3)"; do
-    if [ -x "$cand" ] && "$cand" -c 'import mutmut' 2>/dev/null; then PYTHON=$cand; break; fi
-  done
+VENV=${VENV:-$ROOT/.venv}
+if [ -z "${PYTHON:-}" ]; then
+  if [ -x "$VENV/bin/python" ]; then PYTHON=$VENV/bin/python; else PYTHON=$(command -v python3); fi
 fi
-if [ -z "$PYTHON" ]; then
-  echo "tools/mutation.sh: no Python with mutmut found; set PYTHON= or pip install -e '.[mutation]'" >&2
+if ! "$PYTHON" -c 'import mutmut' 2>/dev/null; then
+  echo "tools/mutation.sh: $PYTHON has no mutmut: pip install -e '.[mutation]', or set VENV= or PYTHON=" >&2
   exit 2
 fi
 MUTMUT=("$PYTHON" -m mutmut)
 MUTATION_DIR=${MUTATION_DIR:-$ROOT/.mutation}
 CHILDREN=${MUTATION_CHILDREN:-1}
 
-usage() { sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
-[ $# -ge 1 ] || usage
-case "$1" in -h|--help) usage ;; esac
 
-if [ "$1" = --show ]; then
-  # the diff of the last run's mutants: tools/mutation.sh --show ID... (no ID: every one not killed)
-  shift
-  cd "$MUTATION_DIR/work"
-  if [ $# -eq 0 ]; then
-    mapfile -t ids < <(grep -v -E ': (killed|timeout)$' "$MUTATION_DIR/results.txt" | sed 's/^ *//; s/: [^:]*$//')
-    set -- "${ids[@]}"
-  fi
-  for id in "$@"; do "${MUTMUT[@]}" show "$id"; echo; done
-  exit 0
-fi
-
+SHOW=0
+if [ "$1" = --show ]; then SHOW=1; shift; [ $# -ge 1 ] || usage; fi
 MODULE=${1%/}
 shift
 [ -e "$ROOT/$MODULE" ] || { echo "tools/mutation.sh: no $MODULE under $ROOT" >&2; exit 2; }
@@ -80,18 +72,31 @@ default_tests() {
        if [ -f "$ROOT/tests/test_$stem.py" ]; then echo "tests/test_$stem.py"; fi ;;
   esac
 }
-if [ $# -gt 0 ]; then TESTS=("$@"); else read -r -a TESTS <<<"$(default_tests "$MODULE")"; fi
+if [ $# -gt 0 ] && [ $SHOW = 0 ]; then TESTS=("$@"); else read -r -a TESTS <<<"$(default_tests "$MODULE")"; fi
 [ ${#TESTS[@]} -gt 0 ] || { echo "tools/mutation.sh: no default tests for $MODULE; name the test files" >&2; exit 2; }
 for t in "${TESTS[@]}"; do [ -f "$ROOT/$t" ] || { echo "tools/mutation.sh: no test file $t" >&2; exit 2; }; done
 
 if [ -d "$ROOT/$MODULE" ]; then ONLY="$MODULE/*"; else ONLY="$MODULE"; fi
 SLUG=$(echo "$MODULE" | sed 's#^rmtc_hil/##; s#\.py$##; s#/#.#g')
-WORK=$MUTATION_DIR/work
-SUMMARY=$MUTATION_DIR/$SLUG.txt
+OUT=$MUTATION_DIR/$SLUG
+WORK=$OUT/work
+SUMMARY=$OUT/summary.txt
+
+if [ $SHOW = 1 ]; then
+  # the diffs of the last run's mutants: the IDs given, or every one not killed
+  [ -f "$OUT/results.txt" ] || { echo "tools/mutation.sh: no run of $MODULE in $OUT" >&2; exit 2; }
+  if [ $# -eq 0 ]; then
+    mapfile -t ids < <(grep -v -E ': (killed|timeout)$' "$OUT/results.txt" | sed 's/^ *//; s/: [^:]*$//')
+    set -- "${ids[@]}"
+  fi
+  cd "$WORK"
+  for id in "$@"; do "${MUTMUT[@]}" show "$id"; echo; done
+  exit 0
+fi
 
 # --- a fresh copy of the checkout: the package, its data (configs/ and drivers/, which
 # rmtc_hil/configs and rmtc_hil/drivers link to), the tests and pyproject.toml -------------------
-rm -rf "$WORK"
+rm -rf "$OUT"
 mkdir -p "$WORK"
 for p in rmtc_hil configs drivers tests pyproject.toml; do
   cp -a "$ROOT/$p" "$WORK/"
@@ -123,15 +128,15 @@ EOF
 export MPLBACKEND=Agg RERUN_ANALYTICS=0 RERUN_ANALYTICS_ENABLED=false
 echo "tools/mutation.sh: mutating $ONLY against ${TESTS[*]} (mutmut $("$PYTHON" -c 'import importlib.metadata as m; print(m.version("mutmut"))'), $CHILDREN worker; scratch $MUTATION_DIR)"
 cd "$WORK"
-"${MUTMUT[@]}" run --max-children "$CHILDREN" >"$MUTATION_DIR/run.log" 2>&1 || {
+"${MUTMUT[@]}" run --max-children "$CHILDREN" >"$OUT/run.log" 2>&1 || {
   rc=$?
-  tail -n 40 "$MUTATION_DIR/run.log" >&2
-  echo "tools/mutation.sh: mutmut run failed ($rc); full log $MUTATION_DIR/run.log" >&2
+  tail -n 40 "$OUT/run.log" >&2
+  echo "tools/mutation.sh: mutmut run failed ($rc); full log $OUT/run.log" >&2
   exit "$rc"
 }
-"${MUTMUT[@]}" results --all true >"$MUTATION_DIR/results.txt"
+"${MUTMUT[@]}" results --all true >"$OUT/results.txt"
 
-"$PYTHON" - "$MUTATION_DIR/results.txt" "$MODULE" "${TESTS[*]}" <<'EOF' | tee "$SUMMARY"
+"$PYTHON" - "$OUT/results.txt" "$MODULE" "${TESTS[*]}" <<'EOF' | tee "$SUMMARY"
 import collections
 import sys
 
@@ -171,4 +176,4 @@ if timeouts:
     for k in timeouts:
         print(f"  {k}")
 EOF
-echo "tools/mutation.sh: summary in $SUMMARY; the survivors' diffs: tools/mutation.sh --show [ID...]"
+echo "tools/mutation.sh: summary in $SUMMARY; the survivors' diffs: tools/mutation.sh --show $MODULE [ID...]"
