@@ -11,7 +11,7 @@ import can
 import pytest
 
 from rmtc_hil.config.scaling import DriveFamily, default_scaling_path, load_scaling
-from rmtc_hil.edge.drives.base import DriveBase, DriveState, Feedback
+from rmtc_hil.edge.drives.base import DriveBase, DriveOptions, DriveState, Feedback
 from rmtc_hil.edge.transport import CanTransport, FakeClock
 from rmtc_hil.errors import BusError
 
@@ -40,7 +40,7 @@ class _Drive(DriveBase):
 
 def _drive(timeout_s: float = 0.2) -> tuple[_Drive, _StubTransport]:
     t = _StubTransport()
-    return _Drive("coarse", 3, cast(CanTransport, t), SCALING, heartbeat_timeout_s=timeout_s), t
+    return _Drive("coarse", 3, cast(CanTransport, t), SCALING, DriveOptions(heartbeat_timeout_s=timeout_s)), t
 
 
 def test_initial_state() -> None:
@@ -52,7 +52,7 @@ def test_initial_state() -> None:
                                                                                    None, None)
     assert (d.commands_clamped, d.suppressed_errors, d.last_suppressed_error) == (0, 0, None)
     assert d.read() == Feedback(0.0, None, 0, 0, False)
-    d2 = _Drive("x", 1, cast(CanTransport, t), SCALING, heartbeat_timeout_s=1.0, now_ns=lambda: 42)
+    d2 = _Drive("x", 1, cast(CanTransport, t), SCALING, DriveOptions(heartbeat_timeout_s=1.0), now_ns=lambda: 42)
     assert d2.now_ns() == 42
 
 
@@ -64,7 +64,7 @@ def test_register_routes_every_id_to_on_frame() -> None:
 
 def test_the_base_leaves_frames_to_the_protocol() -> None:
     t = _StubTransport()
-    base = DriveBase("b", 1, cast(CanTransport, t), SCALING, heartbeat_timeout_s=0.1)
+    base = DriveBase("b", 1, cast(CanTransport, t), SCALING, DriveOptions(heartbeat_timeout_s=0.1))
     with pytest.raises(NotImplementedError):
         base.arbitration_ids()
     with pytest.raises(NotImplementedError):
