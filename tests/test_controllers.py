@@ -474,6 +474,180 @@ def test_predicted_law_reports_its_parts() -> None:
                 assert o.u_ff_v == pytest.approx(u_d, rel=1e-9, abs=0.0)
 
 
+# ------------------------------------------------------------------ the delay-aware law, step by step
+# (what tools/mutation.sh found unchecked: the predictor path of the tracking law was checked through
+# its parts only; docs/testing.md, "Mutation score"). The reference is written from the docstrings of
+# this module and of core.predictor, for a drive without a torque lag: the plant's exact discretisation
+# over any interval h in closed form, the commands' set-point changes as break-points.
+
+
+def _phi_gamma(a: float, b: float, h: float) -> tuple[float, float, float, float]:
+    """(Φ12, Φ22, Γ1, Γ2) of the plant ÿ + aẏ = b·u over h with u held: x(h) = Φ·x(0) + Γ·u."""
+    x = a * h
+    assert 0.0 <= x < 0.1
+    # 1 − e^{−x} and x − 1 + e^{−x} by their series (no cancellation)
+    s1 = s2 = 0.0
+    term = -1.0
+    for n in range(1, 12):
+        term *= -x / n  # (−1)^(n+1) x^n / n!
+        s1 += term
+        if n >= 2:
+            s2 -= term
+    return s1 / a, 1.0 - s1, b * s2 / (a * a), b * s1 / a
+
+
+class _RefPredictedTracking:
+    """pd, pd-po, rmtc, rmtc-ff with Q of order 1, delay-aware for a drive that applies u(k) from
+    t_k + (d + f)·T (no lag) and samples the position ``age`` before t_k:
+
+    - velocity (39) of the sample, moved forward by δ = T(1/2 + w/(1−w)) along the model:
+      x2 + δ·(b·(ū + ψ̂) − a·x2), ū the observers' u(k−1);
+    - ū = B⁺Δ(k−1), Δ(k−1) the state increment the commands in force over [t_k − T − age, t_k − age)
+      cause from rest (B the ZOH input of (37) over T, B⁺ = Bᵀ/(BᵀB));
+    - ŷ, v̂ = the state at t_k + L, L = (d + f)·T, from the sample at t_k − age under the commands in
+      force and a constant input disturbance ψ̂ (ψ̂ = 0 for pd);
+    - ψ̂_B(k) = Q[B⁺(x(k) − A·x(k−1)) − ū] (x2 the observer's velocity: reference-aided for rmtc-ff);
+      the RPC's ψ̂_F(k) = Q[B⁺(x_d(t_k + L) − A·x_d(t_{k−1} + L)) − u(k−1) as sent];
+    - e = y_d(t_k + L) − ŷ, ė = ẏ_d(t_k + L) − v̂, u = clip(K_P·e + K_D·ė + u_ff − ψ̂ + extra, ±u_max),
+      u_ff = B⁺(x_d(t_k + L + T) − A·x_d(t_k + L))."""
+
+    def __init__(self, kind: ControllerKind, g: ControllerGains, a: float, b: float, d: int, f: float, age: float,
+                 y0: float) -> None:
+        self.kind, self.g, self.a, self.b, self.d, self.f, self.age = kind, g, a, b, d, f, age
+        self.lead = (d + f) * T
+        w = g.velocity_filter_w
+        self.delta = T * (0.5 + w / (1.0 - w))
+        a12, a22, b1, b2 = _phi_gamma(a, b, T)
+        nb = b1 * b1 + b2 * b2
+        self.m = (a12, a22, b1 / nb, b2 / nb)
+        self.u: list[float] = []  # every command so far, as sent: u[j] = u(j)
+        self.k = 0
+        self.y_prev, self.v = y0, 0.0  # filter (39) of the measurement, at rest at y0
+        self.r_prev, self.r_v = y0, 0.0  # filter (39) of the reference at the sample instant
+        self.q_b = self.q_f = self.psi_f_prev = 0.0
+        self.x1p, self.x2p, self.xd1p, self.xd2p = y0, 0.0, y0, 0.0
+
+    def _eq(self, x1: float, x2: float, x1p: float, x2p: float) -> float:
+        a12, a22, bp1, bp2 = self.m
+        return bp1 * (x1 - x1p - a12 * x2p) + bp2 * (x2 - a22 * x2p)
+
+    def _cmd(self, j: int) -> float:
+        """u(k + j): 0 before the first step; never one not yet computed."""
+        n = self.k + j
+        assert n < self.k
+        return self.u[n] if n >= 0 else 0.0
+
+    def _propagate(self, r0: float, r1: float, y: float, v: float) -> tuple[float, float]:
+        """The state at t_k + r1 from (y, v) at t_k + r0 under the commands in force (u(k + j) from
+        t_k + (j + d)·T + f·T)."""
+        t0 = r0
+        while t0 < r1 - 1e-15:
+            j = math.floor((t0 - self.lead) / T + 1e-9)
+            t1 = min(r1, (j + 1) * T + self.lead)
+            p12, p22, g1, g2 = _phi_gamma(self.a, self.b, t1 - t0)
+            u = self._cmd(j)
+            y, v = y + p12 * v + g1 * u, p22 * v + g2 * u
+            t0 = t1
+        return y, v
+
+    def step(self, y: float, r: dict[str, tuple[float, float]], extra: float) -> dict[str, float]:
+        g, w, kind = self.g, self.g.velocity_filter_w, self.kind
+        self.v = w * self.v + (1 - w) * (y - self.y_prev) / T
+        self.y_prev = y
+        dy, dv = self._propagate(-T - self.age, -self.age, 0.0, 0.0)
+        _, _, bp1, bp2 = self.m
+        u_bar = bp1 * dy + bp2 * dv
+        psi = 0.0
+        if kind is not ControllerKind.PD:
+            x2 = self.v
+            if kind is ControllerKind.RMTC_FF and g.ff_reference_aided_observer:
+                ry_o, rv_o = r["obs"]
+                self.r_v = w * self.r_v + (1 - w) * (ry_o - self.r_prev) / T
+                self.r_prev = ry_o
+                x2 = self.v + (rv_o - self.r_v)
+            self.q_b = g.q_pole * self.q_b + g.q_gain * (self._eq(y, x2, self.x1p, self.x2p) - u_bar)
+            psi = self.q_b
+            self.x1p, self.x2p = y, x2
+            if kind is ControllerKind.RMTC or (kind is ControllerKind.RMTC_FF and g.ff_keeps_rpc_feedforward):
+                ry_l, rv_l = r["lead"]
+                self.q_f = g.q_pole * self.q_f + g.q_gain * (self._eq(ry_l, rv_l, self.xd1p, self.xd2p)
+                                                             - self._cmd(-1))
+                psi += self.q_f - self.psi_f_prev
+                self.psi_f_prev = self.q_f
+                self.xd1p, self.xd2p = ry_l, rv_l
+        v0 = self.v + self.delta * (self.b * (u_bar + psi) - self.a * self.v)
+        y_hat, v_hat = self._propagate(-self.age, self.lead, y, v0)
+        _, _, g1, g2 = _phi_gamma(self.a, self.b, self.age + self.lead)  # the constant ψ̂ over the horizon
+        y_hat, v_hat = y_hat + g1 * psi, v_hat + g2 * psi
+        ry, rv = r["lead"]
+        e, edot = ry - y_hat, rv - v_hat
+        mu = g.k_p * e + g.k_d * edot
+        u_ff = self._eq(*r["lead_next"], ry, rv) if kind is ControllerKind.RMTC_FF else 0.0
+        u = min(max(mu + u_ff - psi + extra, -g.u_max_v), g.u_max_v)
+        self.u.append(u)
+        self.k += 1
+        return {"u_v": u, "u_feedback_v": mu, "psi_hat_v": psi, "u_ff_v": u_ff, "u_nmc_v": extra, "error_m": e,
+                "error_rate_mps": edot, "velocity_mps": self.v}
+
+
+@pytest.mark.parametrize(
+    ("d", "f", "offset_of_t"), [(1, 0.0, 0.0), (2, 0.0, 0.0), (1, 0.35, 0.6), (0, 0.7, 0.45)],
+)
+@pytest.mark.parametrize("rate", list(ErrorRateMode))
+@pytest.mark.parametrize(
+    ("kind", "extra_gains"),
+    [(ControllerKind.PD, {}), (ControllerKind.PD_PO, {}), (ControllerKind.RMTC, {}), (ControllerKind.RMTC_FF, {}),
+     (ControllerKind.RMTC_FF, {"ff_keeps_rpc_feedforward": True, "ff_reference_aided_observer": False}),
+     (ControllerKind.RMTC_FF, {"ff_keeps_rpc_feedforward": True})],
+)
+def test_predicted_tracking_laws_step_by_step(kind: ControllerKind, extra_gains: dict[str, bool],
+                                              rate: ErrorRateMode, d: int, f: float, offset_of_t: float) -> None:
+    """The delay-aware law (delay_compensation, a delaying timing): every output of every step of a move
+    equals the independent implementation above (1e-12 of the terms' scale: rounding), through
+    saturation, an extra input and a reset away from 0, with the supervisor sending a clamped command
+    on some steps (``record_sent``: the observers' u(k−1) as applied and as sent, and the prediction,
+    then use the clamped one)."""
+    a, b, y0, dist = 8.0, 4.0, 0.02, 3e-3
+    g = ControllerGains(k_p=3000.0, k_d=60.0, u_max_v=1.1, q_gain=0.2, q_pole=0.8, velocity_filter_w=0.4,
+                        error_rate=rate, **extra_gains)
+    tm = DriveTiming(input_delay_samples=d, input_delay_fraction=f, encoder_offset_s=offset_of_t * T)
+    ctrl = TrackingController(kind, NominalModel.of(a, b, T), g, timing=tm)
+    assert ctrl.predictor is not None and ctrl.timing is tm
+    lead, age = (d + f) * T, offset_of_t * T
+    assert ctrl.reference_offsets_s == pytest.approx((lead, -age), rel=1e-15, abs=1e-18)
+    ctrl.reset(y0)
+    ref_law = _RefPredictedTracking(kind, g, a, b, d, f, age, y0)
+    t_f = 0.05
+
+    def xd(t: float) -> tuple[float, float]:
+        """The move: y0 → y0 + dist along 1 − cos over t_f, at rest outside."""
+        s = min(max(t, 0.0), t_f)
+        return y0 + 0.5 * dist * (1.0 - math.cos(math.pi * s / t_f)), 0.5 * dist * math.pi / t_f * (
+            math.sin(math.pi * s / t_f))
+
+    rng = np.random.default_rng(5)
+    ref = ReferenceSample()
+    saturated = clamped = 0
+    n = 80
+    for k in range(n):
+        t = k * T
+        y = xd(t - 3e-3)[0] + float(rng.normal(0.0, 2e-6))
+        r = {"now": xd(t), "next": xd(t + T), "lead": xd(t + lead), "lead_next": xd(t + lead + T), "obs": xd(t - age)}
+        ref.set(*r["now"], 0.0, *r["next"]).set_shifted(*r["lead"], *r["lead_next"], *r["obs"])
+        extra = float(rng.normal(0.0, 0.2))
+        o = ctrl.step(k, y, ref, extra)
+        want = ref_law.step(y, r, extra)
+        for name in _OUT_FIELDS:
+            assert getattr(o, name) == pytest.approx(want[name], rel=1e-12, abs=_OUT_ABS[name]), (k, name)
+        saturated += abs(o.u_v) == g.u_max_v
+        sent = min(max(o.u_v, -0.6), 0.6)  # the supervisor's clamp
+        if k % 3 != 0 and sent != o.u_v:
+            ctrl.record_sent(sent)
+            ref_law.u[-1] = sent
+            clamped += 1
+    assert 0 < saturated < n and clamped >= 5
+
+
 @pytest.mark.parametrize("kind", [ControllerKind.PTOS, ControllerKind.PTOS_CONTINUOUS])
 def test_ptos_step_by_step(kind: ControllerKind) -> None:
     """PTOS (35)–(36) against the equations: h* = h1 where |e| > y_l (with sgn(0) = 0), h2 inside,
