@@ -36,13 +36,12 @@ minutes. docs/identify-tune-run.md, "Hidden plants", has the figures.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
-from typing import Any
 
 import pytest
 import yaml
+from emulated_run import run_scripted_moves
 
 from rmtc_hil import cli
 from rmtc_hil.config.system import load_system
@@ -71,23 +70,6 @@ def rig_config(path: Path, name: str, plant: dict[str, StageParams], channel: st
     path.write_text(yaml.safe_dump(cfg, sort_keys=False), encoding="utf-8")
     return path
 
-
-def run_moves(cfg: Any, channel: str) -> list[Any]:
-    """The config's scripted moves on its in-process emulator, on a simulated clock."""
-    from rmtc_hil.app.compose import build_system
-    from rmtc_hil.edge.loop import SimClock
-
-    assert cfg.emulator is not None
-    cfg = dataclasses.replace(cfg, drives=dataclasses.replace(cfg.drives, channel=channel),
-                              emulator=dataclasses.replace(cfg.emulator, bus=dataclasses.replace(cfg.emulator.bus,
-                                                                                                 channel=channel)))
-    with build_system(cfg, clock=SimClock(), realtime=False, source="test") as system:
-        d = system.daemon
-        d.finish_script()
-        d.stop_on_fault = True
-        system.run(duration_s=20.0, handle_signals=False)
-        assert d.summary()["fault"] is None
-        return list(d.moves.history)
 
 
 def with_true_plant(daemon_yaml: Path, plant: dict[str, StageParams], out: Path) -> Path:
@@ -125,7 +107,7 @@ def test_hidden_plant_identify_tune_run(name: str, tmp_path: Path, virtual_chann
     assert ch["analysis"]["stable"]
 
     cfg = load_system(with_true_plant(out / "daemon.yaml", plant, tmp_path / "daemon-true.yaml"))
-    records = run_moves(cfg, virtual_channel)
+    records = run_scripted_moves(cfg, virtual_channel)
     c = plant["coarse"]
     mtt = MovePlant(c.a, c.b, cfg.control.u_plan_v, max(c.coulomb_pos_v, c.coulomb_neg_v))
     assert len(records) == len(cfg.script.moves_m) >= 4

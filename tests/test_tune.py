@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 import yaml
+from emulated_run import run_scripted_moves
 
 from rmtc_hil import cli
 from rmtc_hil.app import tune as app_tune
@@ -147,7 +148,7 @@ def test_non_paper_plant_tuned_written_and_run_on_its_emulator(tmp_path: Path, v
     cfg = load_system(out / "daemon.yaml")
     assert cfg.control.gains.k_p == pytest.approx(ch["gains"]["k_p"])
     assert cfg.emulator is not None and cfg.emulator.stages[0].plant == plant
-    records = _run_daemon(cfg, virtual_channel)
+    records = run_scripted_moves(cfg, virtual_channel)
     assert len(records) == 4
     for rec in records:
         assert rec.settled and rec.settle_time_s is not None
@@ -157,23 +158,6 @@ def test_non_paper_plant_tuned_written_and_run_on_its_emulator(tmp_path: Path, v
                    "--seeds", "1", "--no-corners", "--json"])
     assert rc == 0
 
-
-def _run_daemon(cfg: Any, channel: str) -> list[Any]:
-    """The config's scripted moves on its in-process emulator, on a simulated clock."""
-    from rmtc_hil.app.compose import build_system
-    from rmtc_hil.edge.loop import SimClock
-
-    assert cfg.emulator is not None
-    cfg = dataclasses.replace(cfg, drives=dataclasses.replace(cfg.drives, channel=channel),
-                              emulator=dataclasses.replace(cfg.emulator, bus=dataclasses.replace(cfg.emulator.bus,
-                                                                                                 channel=channel)))
-    with build_system(cfg, clock=SimClock(), realtime=False, source="test") as system:
-        d = system.daemon
-        d.finish_script()
-        d.stop_on_fault = True
-        system.run(duration_s=20.0, handle_signals=False)
-        assert d.summary()["fault"] is None
-        return list(d.moves.history)
 
 
 # --------------------------------------------------------------------------- Dask = local pool
