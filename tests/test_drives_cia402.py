@@ -11,6 +11,7 @@ from typing import Any, cast
 import can
 import canopen
 import pytest
+from stub_transport import RecordingTransport
 from test_drives_fakes import FakeCia402Node
 
 from rmtc_hil.config.drives import AxisDriveConfig, DriveProtocol, DrivesConfig, Interface
@@ -20,7 +21,7 @@ from rmtc_hil.edge.drives import cia402 as drv
 from rmtc_hil.edge.drives.base import Drive, DriveState
 from rmtc_hil.edge.drives.cia402 import Cia402Drive, Cia402Master, Cia402Options, emcy_text
 from rmtc_hil.edge.drives.factory import build_drive_group
-from rmtc_hil.edge.transport import CanTransport, FakeClock
+from rmtc_hil.edge.transport import CanTransport
 from rmtc_hil.errors import BusError, DriveError, DriveFault, TimeoutError_, UnknownFrameError
 
 SCALING = load_scaling(default_scaling_path(DriveFamily.CIA402)).axis("coarse")
@@ -366,21 +367,7 @@ SW_ENABLED = co.statusword_for_state(co.Cia402State.OPERATION_ENABLED)  # 0x0237
 SW_FAULT = co.statusword_for_state(co.Cia402State.FAULT)  # 0x0208
 
 
-class _Transport:
-    def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-        self.handlers: dict[int, Any] = {}
-        self.now_ns = FakeClock(1_000_000_000)
-        self.fail: Exception | None = None
-
-    def register(self, arbitration_id: int, handler: Any, *, remote: bool = False) -> None:
-        self.handlers[arbitration_id] = handler
-
-    def send(self, arbitration_id: int, data: bytes) -> bool:
-        if self.fail is not None:
-            raise self.fail
-        self.sent.append((arbitration_id, bytes(data)))
-        return True
+_Transport = RecordingTransport
 
 
 def _rig(**opts: Any) -> tuple[Cia402Drive, _Transport, Cia402Master]:

@@ -11,6 +11,7 @@ from typing import Any, cast
 
 import can
 import pytest
+from stub_transport import RecordingTransport
 from test_drives_fakes import FakeODrive
 
 from rmtc_hil.config.drives import AxisDriveConfig, DriveProtocol, DrivesConfig, Interface
@@ -19,7 +20,7 @@ from rmtc_hil.core.protocol import odrive as od
 from rmtc_hil.edge.drives.base import Drive, DriveState
 from rmtc_hil.edge.drives.factory import build_drive_group
 from rmtc_hil.edge.drives.odrive import ODriveDrive, ODriveOptions, odrive_error_text
-from rmtc_hil.edge.transport import CanTransport, FakeClock
+from rmtc_hil.edge.transport import CanTransport
 from rmtc_hil.errors import BusError, DriveError, DriveFault, TimeoutError_, ValueRangeError
 
 SCALING = load_scaling(default_scaling_path(DriveFamily.ODRIVE)).axis("coarse")
@@ -305,23 +306,11 @@ def test_factory_builds_an_odrive_group(virtual_channel: str) -> None:
 # that jumps to the deadline when nothing came; every fault reason and error text exactly ---------------
 
 
-class _Transport:
+class _Transport(RecordingTransport):
     def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-        self.handlers: dict[int, Any] = {}
-        self.now_ns = FakeClock(1_000_000_000)
+        super().__init__()
         self.answer: Callable[[], None] | None = None  #: called on every wait: the axis's frames
         self.deadlines: list[int] = []  #: each wait's deadline, from the time it began
-        self.fail: Exception | None = None
-
-    def register(self, arbitration_id: int, handler: Any, *, remote: bool = False) -> None:
-        self.handlers[arbitration_id] = handler
-
-    def send(self, arbitration_id: int, data: bytes) -> bool:
-        if self.fail is not None:
-            raise self.fail
-        self.sent.append((arbitration_id, bytes(data)))
-        return True
 
     def receive_until(self, deadline_ns: int, done: Callable[[], bool]) -> bool:
         self.deadlines.append(deadline_ns - self.now_ns.t_ns)
