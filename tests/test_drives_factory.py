@@ -40,6 +40,10 @@ class _StubDrive:
     def read(self) -> Feedback:
         return Feedback(0.0, None, 0, self.seq, False)
 
+    @property
+    def sequence(self) -> int:
+        return self.seq
+
     def supervise(self, now_ns: int) -> None:
         self.log.append(("supervise", self.name, now_ns))
 
@@ -139,8 +143,15 @@ def test_lookup_sequences_and_freshness() -> None:
     assert not done()  # every drive must have a new sample
     drives[1].seq = 10
     assert done()
-    with pytest.raises(ValueError):  # one sequence per drive, or it is a bug
-        g.all_fresh([4])()
+    with pytest.raises(ValueError, match=r"^all_fresh: 1 sequence numbers for 2 drives$"):  # a bug: say so at once
+        g.all_fresh([4])
+    seen = [5, 10]  # the daemon's way: one predicate, the list it reads updated in place every cycle
+    done = g.all_fresh(seen)
+    assert not done()
+    drives[0].seq, drives[1].seq = 6, 11
+    assert done()
+    seen[:] = [6, 11]
+    assert not done()
 
 
 def test_any_fault_and_close() -> None:

@@ -236,6 +236,20 @@ def test_frame_deepcopy_is_the_same_frame_with_its_own_payload(arb: int, data: b
         assert f.data[0] != ours.data[0]  # the copy is independent
 
 
+@given(arb=st.integers(0, 0x7FF), data=st.binary(max_size=8), remote=st.booleans())
+def test_frame_standard_is_the_frame_message_init_makes(arb: int, data: bytes, remote: bool) -> None:
+    # Frame.standard skips Message.__init__: every field must still be the constructor's
+    ours = Frame.standard(arb, None if remote else data, len(data), remote)
+    theirs = can.Message(arbitration_id=arb, data=None if remote else data, is_extended_id=False,
+                         is_remote_frame=remote, dlc=len(data), check=True)
+    assert type(ours) is Frame
+    for name in _MESSAGE_FIELDS:
+        assert getattr(ours, name) == getattr(theirs, name), name
+    assert isinstance(ours.data, bytearray)
+    # a payload given as bytes on a remote frame is dropped, as python-can drops it
+    assert Frame.standard(arb, b"\x01", 1, True).data == bytearray()
+
+
 def test_transport_sends_frames_a_virtual_receiver_sees_unchanged() -> None:
     a = can.Bus(interface="virtual", channel="frame-copy", receive_own_messages=False)
     b = can.Bus(interface="virtual", channel="frame-copy")
@@ -245,6 +259,11 @@ def test_transport_sends_frames_a_virtual_receiver_sees_unchanged() -> None:
         msg = b.recv(1.0)
         assert msg is not None and isinstance(msg, Frame)
         assert (msg.arbitration_id, bytes(msg.data), msg.dlc, msg.is_rx) == (0x201, b"\x0f\x00\x10\x27", 4, True)
+        buf = bytearray(b"\x01\x02")  # the drives reuse one buffer per PDO: send must copy it
+        assert t.send(0x202, buf)
+        buf[0] = 0xFF
+        msg = b.recv(1.0)
+        assert msg is not None and bytes(msg.data) == b"\x01\x02"
     finally:
         a.shutdown()
         b.shutdown()

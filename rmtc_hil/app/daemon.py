@@ -220,7 +220,8 @@ class Daemon:
         self.reference_offsets_s: tuple[float, float] = self.law.reference_offsets_s
         self.u = [0.0] * self.n_axes
         self.positions = [0.0] * self.n_axes
-        self._seq = [d.read().sequence for d in self.drives]
+        self._seq = [d.sequence for d in self.drives]  #: updated in place by _supervise
+        self._all_fresh = group.all_fresh(self._seq)  #: receive_until's done: every drive past _seq
         self._rx_latest_ns = 0  #: this cycle's newest fresh encoder frame (latency: frame in → torque out)
         self._out: StageCommand | None = None  #: this cycle's law output (None: the law did not step)
         #: commands from this process (scripts, signals, tests): the same requests ctl sends
@@ -343,7 +344,7 @@ class Daemon:
             t0 = time.monotonic_ns()
             peer.service(now_ns)
             self.stats.record_peer(time.monotonic_ns() - t0)
-        group.transport.receive_until(now_ns + self.frame_wait_ns, group.all_fresh(self._seq))
+        group.transport.receive_until(now_ns + self.frame_wait_ns, self._all_fresh)
 
     def _supervise(self, k: int, now_ns: int, t_s: float) -> None:
         """Everything that may stop or redirect motion, in this order: the supervisor sees the bus,
@@ -481,7 +482,8 @@ class Daemon:
         c.lateness_s = st.current_late_ns * 1e-9  # this cycle's wake-up
         c.overruns = st.current_overruns
         c.compute_s = st.last_compute_ns * 1e-9  # the previous cycle's (this one is not over)
-        c.latency_s = st.latency_ns[(st.latencies - 1) % st.capacity] * 1e-9 if st.latencies else None
+        lat = st.last_latency_ns
+        c.latency_s = lat * 1e-9 if lat is not None else None
         self._write_row(self._row_view, c)
         self.sink.log_cycle(k, now_ns, self.row)
         events = self.supervisor.events

@@ -218,9 +218,10 @@ class DelayPredictor:
         h = self.hist
         ue = z_obs * self.zeta
         zn = self.model.zeta_zeta * self.zeta
+        has_lag = self.model.has_lag
         for i, u in enumerate(h):
             ue = ue + w_obs[i] * u
-            if self.model.has_lag:
+            if has_lag:
                 zn = zn + w_zeta[i] * u
         self.zeta = zn
         self.u_equivalent = ue

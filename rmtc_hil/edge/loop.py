@@ -32,6 +32,7 @@ Typical use (the daemon)::
 
 from __future__ import annotations
 
+import array
 import ctypes
 import ctypes.util
 import os
@@ -257,12 +258,17 @@ class LoopStats:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
-        self.late_ns = np.zeros(self.capacity, dtype=np.int64)
-        self.compute_ns = np.zeros(self.capacity, dtype=np.int64)
-        self.latency_ns = np.zeros(self.capacity, dtype=np.int64)
+        # array.array, not numpy: the loop writes one element per ring per cycle, and an element store
+        # into an ndarray costs several times a store into an array (summary reads them through numpy)
+        zeros = bytes(8 * self.capacity)
+        self.late_ns = array.array("q", zeros)
+        self.compute_ns = array.array("q", zeros)
+        self.latency_ns = array.array("q", zeros)
         #: time the cycle spent servicing an in-process peer (the emulator of demo/bench/tests): not the
         #: daemon's own work, so ``summary`` reports it apart and ``daemon_compute`` = compute − peer
-        self.peer_ns = np.zeros(self.capacity, dtype=np.int64)
+        self.peer_ns = array.array("q", zeros)
+        self.current_peer_ns = 0  #: this cycle's peer time so far (written to ``peer_ns`` by :meth:`record`)
+        self.last_latency_ns: int | None = None  #: the latest latency recorded (None before the first)
         self.cycles = 0  #: cycles run (entries written to the lateness/compute rings)
         self.latencies = 0  #: latency entries written
         self.overruns = 0  #: skipped deadlines
@@ -280,11 +286,11 @@ class LoopStats:
         """Called by the loop right before the cycle body; clears this cycle's peer time."""
         self.current_late_ns = late_ns
         self.current_overruns = overruns
-        self.peer_ns[self.cycles % self.capacity] = 0
+        self.current_peer_ns = 0
 
     def record_peer(self, peer_ns: int) -> None:
         """Time this cycle's body spent in an in-process peer (called by the cycle body)."""
-        self.peer_ns[self.cycles % self.capacity] += peer_ns
+        self.current_peer_ns += peer_ns
 
     def record(self, late_ns: int, compute_ns: int, skipped: int) -> None:
         """Record one finished cycle: wake-up lateness and body duration [ns], deadlines skipped before it.
@@ -292,6 +298,8 @@ class LoopStats:
         i = self.cycles % self.capacity
         self.late_ns[i] = late_ns
         self.compute_ns[i] = compute_ns
+        self.peer_ns[i] = self.current_peer_ns
+        self.current_peer_ns = 0
         self.cycles += 1
         self.last_late_ns = late_ns
         self.last_compute_ns = compute_ns
@@ -307,6 +315,7 @@ class LoopStats:
         """Encoder frame received → torque frame sent, for this cycle (called by the cycle body)."""
         self.latency_ns[self.latencies % self.capacity] = latency_ns
         self.latencies += 1
+        self.last_latency_ns = latency_ns
 
     def snapshot(self) -> StatsSnapshot:
         """The counters and last/max lateness and compute time [s], without touching the rings."""
@@ -315,8 +324,8 @@ class LoopStats:
             self.last_compute_ns * 1e-9, self.max_late_ns * 1e-9, self.max_compute_ns * 1e-9,
         )
 
-    def _recent(self, ring: np.ndarray, n: int) -> np.ndarray:
-        return ring[: min(n, self.capacity)].copy()
+    def _recent(self, ring: array.array[int], n: int) -> np.ndarray:
+        return np.frombuffer(ring, dtype=np.int64, count=min(n, self.capacity)).copy()
 
     def summary(self) -> dict[str, float | int | None]:
         """Counters plus lateness/compute/latency p50/p99/p99.9/max [s] over the rings (not for the loop thread).

@@ -61,32 +61,55 @@ _WAIT_SLICE_S = 0.0005  #: receive_until blocks in recv for at most this long at
 
 
 class Frame(can.Message):
-    """A ``can.Message`` whose deep copy copies its payload directly.
+    """A ``can.Message`` that is cheap to make and to deep-copy.
 
     python-can's ``virtual`` bus deep-copies every frame once per receiving bus, and
     ``Message.__deepcopy__`` copies the payload through :func:`copy.deepcopy`'s generic reduce
     protocol: on this project's machines about 60 % of a virtual send, which the loop paid three
     times a cycle for nothing. The copy made here is the same frame, field for field, with its own
-    ``bytearray``; every other interface never copies, so nothing changes there."""
+    ``bytearray``; every other interface never copies, so nothing changes there. :meth:`standard`
+    makes the loop's frames without ``Message.__init__``'s keyword handling (a third of its cost)."""
 
     __slots__ = ()
 
+    @classmethod
+    def standard(cls, arbitration_id: int, data: bytes | bytearray | None, dlc: int,
+                 is_remote: bool = False) -> Frame:
+        """A standard-id (11-bit) data frame, or a remote frame (``data`` None), as
+        ``Message(arbitration_id=…, data=…, is_extended_id=False, is_remote_frame=…, dlc=…)`` makes it."""
+        m = _new(cls)
+        m.timestamp = 0.0
+        m.arbitration_id = arbitration_id
+        m.is_extended_id = False
+        m.is_remote_frame = is_remote
+        m.is_error_frame = False
+        m.channel = None
+        m.dlc = dlc
+        m.data = bytearray() if data is None or is_remote else bytearray(data)
+        m.is_fd = False
+        m.is_rx = True
+        m.bitrate_switch = False
+        m.error_state_indicator = False
+        return m
+
     def __deepcopy__(self, memo: dict[int, Any] | None) -> Frame:
-        return Frame(
-            timestamp=self.timestamp,
-            arbitration_id=self.arbitration_id,
-            is_extended_id=self.is_extended_id,
-            is_remote_frame=self.is_remote_frame,
-            is_error_frame=self.is_error_frame,
-            channel=self.channel,  # a str, an int or None: immutable
-            dlc=self.dlc,
-            data=bytearray(self.data),
-            is_fd=self.is_fd,
-            is_rx=self.is_rx,
-            bitrate_switch=self.bitrate_switch,
-            error_state_indicator=self.error_state_indicator,
-            check=False,
-        )
+        m = _new(Frame)
+        m.timestamp = self.timestamp
+        m.arbitration_id = self.arbitration_id
+        m.is_extended_id = self.is_extended_id
+        m.is_remote_frame = self.is_remote_frame
+        m.is_error_frame = self.is_error_frame
+        m.channel = self.channel  # a str, an int or None: immutable
+        m.dlc = self.dlc
+        m.data = bytearray(self.data)
+        m.is_fd = self.is_fd
+        m.is_rx = self.is_rx
+        m.bitrate_switch = self.bitrate_switch
+        m.error_state_indicator = self.error_state_indicator
+        return m
+
+
+_new = object.__new__
 
 Handler = Callable[[int, bytes, int], None]
 
@@ -323,19 +346,15 @@ class CanTransport:
     ) -> bool:
         """Queue one standard-id frame without blocking. True if queued, False if dropped.
 
+        ``data`` is copied into the frame: the caller may reuse its buffer at once.
+
         Raises BusError after ``max_consecutive_tx_drops`` drops in a row, or when the bus is
         closed / the interface is gone (other errno than ENOBUFS/EAGAIN).
         """
         if self._closed:
             raise BusError(f"CAN send of 0x{arbitration_id:03X}: the transport is closed")
-        msg = Frame(
-            arbitration_id=arbitration_id,
-            data=data if not is_remote else None,
-            is_extended_id=False,
-            is_remote_frame=is_remote,
-            dlc=dlc if dlc is not None else (0 if is_remote else len(data)),
-            check=False,
-        )
+        msg = Frame.standard(arbitration_id, data, dlc if dlc is not None else (0 if is_remote else len(data)),
+                             is_remote)
         try:
             self.bus.send(msg, timeout=None)
         except ValueError as exc:  # python-can 4.6 on a shut-down socket (fd -1)

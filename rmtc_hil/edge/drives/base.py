@@ -98,6 +98,11 @@ class Drive(Protocol):
         """The latest encoder sample (its ``sequence`` tells whether it is new). Never blocks."""
         ...
 
+    @property
+    def sequence(self) -> int:
+        """``read().sequence`` without building the sample: what a wait for fresh feedback polls."""
+        ...
+
     def write(self, u_v: float, now_ns: int) -> None:
         """Command the control-law effort u [V] (converted with the drive's scaling to torque)."""
         ...
@@ -205,6 +210,11 @@ class DriveBase:
         self._velocity_mps = velocity_mps
         self._rx_ns = rx_ns
         self._seq += 1
+
+    @property
+    def sequence(self) -> int:
+        """The latest sample's sequence number (= ``read().sequence``)."""
+        return self._seq
 
     def read(self) -> Feedback:
         """The latest sample (one Feedback object per sample: no allocation on a cycle without one)."""

@@ -423,7 +423,7 @@ class Cia402Drive(DriveBase):
         self._controlword = controlword
         co.pack_rpdo1_into(self._rpdo_buf, controlword, 0, self._max_permille)
         seq0 = self._seq
-        self.transport.send(self.rpdo1_cob, bytes(self._rpdo_buf))
+        self.transport.send(self.rpdo1_cob, self._rpdo_buf)  # send copies it
         self.master.tick(self.now_ns())
         self.master.send_sync()
         step = self.now_ns() + int(max(_ENABLE_STEP_S, 2 * self.options.cycle_period_s) * 1e9)
@@ -502,7 +502,7 @@ class Cia402Drive(DriveBase):
     def _send_rpdo(self, controlword: int, permille: int) -> bool:
         self._controlword = controlword
         co.pack_rpdo1_into(self._rpdo_buf, controlword, permille, self._max_permille)
-        return self.transport.send(self.rpdo1_cob, bytes(self._rpdo_buf))
+        return self.transport.send(self.rpdo1_cob, self._rpdo_buf)  # send copies it
 
     # (supervise: DriveBase's heartbeat check; the status-word fault bit and EMCY latch in on_frame)
 

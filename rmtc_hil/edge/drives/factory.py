@@ -67,14 +67,21 @@ class DriveGroup:
 
     def sequences(self) -> list[int]:
         """Each drive's current feedback sequence number, in ``drives`` order (for :meth:`all_fresh`)."""
-        return [d.read().sequence for d in self.drives]
+        return [d.sequence for d in self.drives]
 
     def all_fresh(self, previous: Sequence[int]) -> Callable[[], bool]:
-        """A ``done`` predicate for receive_until: every drive has a newer sample than ``previous``."""
+        """A ``done`` predicate for receive_until: every drive has a newer sample than ``previous``
+        (read when called: a list updated in place keeps one predicate valid for every cycle)."""
         drives = self.drives
+        if len(previous) != len(drives):
+            raise ValueError(f"all_fresh: {len(previous)} sequence numbers for {len(drives)} drives")
 
         def done() -> bool:
-            return all(d.read().sequence != s for d, s in zip(drives, previous, strict=True))
+            # a plain loop, not all(genexpr): the cycle calls this at least twice, and it is half the cost
+            for d, s in zip(drives, previous, strict=True):  # noqa: SIM110
+                if d.sequence == s:
+                    return False
+            return True
 
         return done
 

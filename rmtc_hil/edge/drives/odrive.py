@@ -227,7 +227,7 @@ class ODriveDrive(DriveBase):
 
     def _send_torque(self, torque_nm: float) -> bool:
         od.pack_set_input_torque_into(self._torque_buf, torque_nm, self._max_nm)
-        return self.transport.send(self.input_torque_id, bytes(self._torque_buf))
+        return self.transport.send(self.input_torque_id, self._torque_buf)  # send copies it
 
     def write(self, u_v: float, now_ns: int) -> None:
         """Set_Input_Torque (N·m of u, clamped to max_torque_nm); 0 N·m unless ENABLED."""

@@ -184,7 +184,7 @@ class Emulator:
     # ------------------------------------------------------------------------------------------
     def send(self, arbitration_id: int, data: bytes | bytearray) -> None:
         """Send a standard-id frame now (no injection, ``timeout=0``); a CanError is counted, never raised."""
-        self._send(Frame(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        self._send(Frame.standard(arbitration_id, data, len(data)))
 
     def _send(self, msg: can.Message) -> None:
         try:
