@@ -152,6 +152,10 @@ def test_lookup_sequences_and_freshness() -> None:
     assert done()
     seen[:] = [6, 11]
     assert not done()
+    seen.append(0)  # a list that grew after the predicate was made is the same bug
+    drives[0].seq, drives[1].seq = 7, 12
+    with pytest.raises(ValueError, match="zip"):
+        done()
 
 
 def test_any_fault_and_close() -> None:

@@ -18,7 +18,7 @@ import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import can
 
@@ -39,9 +39,9 @@ class DriveState(enum.Enum):
     FAULT = "fault"
 
 
-@dataclass(frozen=True)
-class Feedback:
-    """The latest encoder sample of an axis, in SI units."""
+class Feedback(NamedTuple):
+    """The latest encoder sample of an axis, in SI units (a NamedTuple: immutable, and made every
+    cycle for each axis at a fraction of a frozen dataclass's cost)."""
 
     position_m: float
     velocity_mps: float | None  #: from the drive, if it reports one
