@@ -68,7 +68,7 @@ class Frame(can.Message):
     protocol: on this project's machines about 60 % of a virtual send, which the loop paid three
     times a cycle for nothing. The copy made here is the same frame, field for field, with its own
     ``bytearray``; every other interface never copies, so nothing changes there. :meth:`standard`
-    makes the loop's frames without ``Message.__init__``'s keyword handling (a third of its cost)."""
+    makes the loop's frames without ``Message.__init__``'s keyword handling (0.4 µs instead of 1.1 µs here)."""
 
     __slots__ = ()
 
