@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from error_texts import assert_raises_exactly
 
 from rmtc_hil.core.controllers import (
     ControllerGains,
@@ -301,9 +302,7 @@ _BAD = [
 
 @pytest.mark.parametrize(("make", "message"), _BAD, ids=[m for _, m in _BAD])
 def test_invalid_parameters_are_named(make: object, message: str) -> None:
-    with pytest.raises(ValueError) as info:
-        make()  # type: ignore[operator]
-    assert str(info.value) == message
+    assert_raises_exactly(ValueError, message, make)  # type: ignore[arg-type]
 
 
 def test_boundary_parameters_are_accepted() -> None:

@@ -16,6 +16,7 @@ import contextlib
 import struct
 
 import pytest
+from error_texts import assert_raises_exactly, assert_raises_with_prefix
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -843,9 +844,7 @@ _ERRORS: list[tuple[str, object, type[Exception], str]] = [
 
 @pytest.mark.parametrize(("fn", "exc", "text"), [e[1:] for e in _ERRORS], ids=[e[0] for e in _ERRORS])
 def test_error_texts(fn: object, exc: type[Exception], text: str) -> None:
-    with pytest.raises(exc) as e:
-        fn()  # type: ignore[operator]
-    assert str(e.value) == text
+    assert_raises_exactly(exc, text, fn)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(("fn", "prefix"), [
@@ -854,9 +853,7 @@ def test_error_texts(fn: object, exc: type[Exception], text: str) -> None:
     (lambda: c.encode_value(c.DataType.UNSIGNED8, 256), "256 does not fit UNSIGNED8: "),
 ])
 def test_error_texts_wrapping_struct(fn: object, prefix: str) -> None:
-    with pytest.raises(ValueRangeError) as e:
-        fn()  # type: ignore[operator]
-    assert str(e.value).startswith(prefix) and len(str(e.value)) > len(prefix)
+    assert_raises_with_prefix(ValueRangeError, prefix, fn)  # type: ignore[arg-type]
 
 
 def test_the_od_entries_are_built_by_their_helper() -> None:
