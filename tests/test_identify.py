@@ -133,8 +133,15 @@ def test_noise_free_fit_is_exact_and_naive_zoh_is_biased() -> None:
 def test_input_delay_is_accounted_for() -> None:
     rec = _experiment(COARSE, COARSE_NOMINAL, COARSE_LIMITS, noise_m=0.0, count_m=0.0, delay_s=0.4e-3, seconds=10)
     ok = fit_stage(rec, FitOptions(input_delay_s=0.4e-3))
-    with pytest.warns(IdentificationWarning, match="not white"):  # a wrong delay leaves structure behind
+    # a wrong delay leaves structure behind: the residual is not white, and stretches the model no
+    # longer follows are dropped; both are said, and nothing else is
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         ignored = fit_stage(rec, FitOptions(input_delay_s=0.0))
+    texts = [str(w.message) for w in caught]
+    assert all(w.category is IdentificationWarning for w in caught), texts
+    assert any("not white" in t for t in texts), texts
+    assert any("one-way stretches dropped" in t for t in texts), texts
     estimated = fit_stage(rec)  # the default: the delay is estimated with the parameters
     assert np.abs(_estimate(ok) / _truth(COARSE) - 1).max() < 1e-5
     assert np.abs(_estimate(ignored) / _truth(COARSE) - 1).max() > 2e-3
