@@ -25,6 +25,7 @@ control:
 loop:
   period_s: 0.001
   pacing: spin
+  spin_sleep_s: 0.0002     # sleep 0.2 ms a cycle, busy-wait the rest: the cycle runs on a warm CPU (about 80 % of it)
 safety:
   coarse: {min_position_m: -0.2, max_position_m: 0.2, u_max_v: 1.3, max_velocity_mps: 0.8}  # b·u_max/a = 0.65 m/s
   fine: {range_m: 0.0005, u_max_v: 1.3}

@@ -21,6 +21,7 @@ from rmtc_hil.edge.loop import (
     MonotonicClock,
     Pacer,
     SimClock,
+    describe_clock,
     measure_floor,
 )
 from rmtc_hil.edge.rt import RtReport, configure_from, configure_realtime, demote_current_thread
@@ -183,6 +184,58 @@ def test_monotonic_clock_modes_wait_until_deadline() -> None:
         assert woke >= dl, pacing
         past = clock.sleep_until(dl - 10_000_000)  # a deadline in the past returns at once
         assert past >= woke
+
+
+class _ScriptedTime:
+    """now() and sleep() for a MonotonicClock: sleep advances time exactly and records its length;
+    every now() call advances time by ``tick_ns`` (so a busy-wait ends)."""
+
+    def __init__(self, t_ns: int, tick_ns: int = 1_000) -> None:
+        self.t_ns = t_ns
+        self.tick_ns = tick_ns
+        self.sleeps_ns: list[int] = []
+
+    def now(self) -> int:
+        self.t_ns += self.tick_ns
+        return self.t_ns
+
+    def sleep(self, s: float) -> None:
+        self.sleeps_ns.append(round(s * 1e9))
+        self.t_ns += round(s * 1e9)
+
+
+@pytest.mark.parametrize(
+    ("spin_sleep_ns", "start_ns", "expected_sleeps_ns"),
+    [
+        (None, 0, [799_000]),  # no cap: sleeps to the margin (deadline 1 ms, margin 0.2 ms; 1 µs per now())
+        (150_000, 0, [150_000]),  # a cap shorter than that: sleeps only the cap, busy-waits the rest
+        (150_000, 700_000, [99_000]),  # late in the period: the margin is nearer than the cap
+        (150_000, 850_000, []),  # inside the margin already: no sleep at all
+    ],
+)
+def test_spin_sleeps_at_most_spin_sleep_then_busy_waits_to_the_deadline(
+    spin_sleep_ns: int | None, start_ns: int, expected_sleeps_ns: list[int]
+) -> None:
+    clock = MonotonicClock(Pacing.SPIN, spin_margin_ns=200_000, spin_sleep_ns=spin_sleep_ns)
+    fake = _ScriptedTime(start_ns)
+    clock._now, clock._sleep = fake.now, fake.sleep
+    woke = clock.sleep_until(1_000_000)
+    assert fake.sleeps_ns == expected_sleeps_ns
+    assert 1_000_000 <= woke <= 1_000_000 + fake.tick_ns  # busy-waited to the deadline, not past it
+
+
+def test_spin_sleep_from_config_and_in_the_clock_line() -> None:
+    cfg = build(LoopConfig, {"period_s": 0.001, "pacing": "spin", "spin_sleep_s": 0.0002})
+    loop = FixedRateLoop.from_config(lambda k, t: None, cfg)
+    assert isinstance(loop.clock, MonotonicClock) and loop.clock.spin_sleep_ns == 200_000
+    assert describe_clock(loop.clock) == "monotonic, pacing spin, margin 200 µs, sleeps at most 200 µs"
+    default = FixedRateLoop.from_config(lambda k, t: None, build(LoopConfig, {}))
+    assert isinstance(default.clock, MonotonicClock) and default.clock.spin_sleep_ns is None
+    assert describe_clock(default.clock) == "monotonic, pacing spin, margin 200 µs"
+    with pytest.raises(ConfigError, match=r"spin_sleep_s: got 0\.001, expected a value < period_s \(0\.001\)"):
+        build(LoopConfig, {"period_s": 0.001, "spin_sleep_s": 0.001}, file="d.yaml")
+    with pytest.raises(ConfigError, match="spin_sleep_s"):
+        build(LoopConfig, {"spin_sleep_s": -1e-4}, file="d.yaml")
 
 
 def test_real_loop_runs_with_monotonic_clock() -> None:

@@ -51,6 +51,10 @@ class LoopConfig:
     period_s: float = field_(1e-3, gt=0.0, le=1.0, doc="control period [s]")
     pacing: Pacing = Pacing.SPIN
     spin_margin_s: float = field_(200e-6, ge=0.0, le=0.01, doc="SPIN: sleep until deadline − margin")
+    spin_sleep_s: float | None = field_(
+        None, ge=0.0, le=0.01,
+        doc="SPIN: sleep at most this long per wait, then busy-wait (null: until deadline − margin)",
+    )
     stats_capacity: int = field_(1 << 16, ge=16, doc="cycles kept in the timing ring buffers")
     status_every_cycles: int = field_(50, ge=1, doc="publish a status snapshot every N cycles")
     frame_wait_s: float = field_(
@@ -61,6 +65,8 @@ class LoopConfig:
     def _validate(self) -> None:
         if self.spin_margin_s >= self.period_s:
             raise ValueError(f"spin_margin_s: got {self.spin_margin_s}, expected a value < period_s ({self.period_s})")
+        if self.spin_sleep_s is not None and self.spin_sleep_s >= self.period_s:
+            raise ValueError(f"spin_sleep_s: got {self.spin_sleep_s}, expected a value < period_s ({self.period_s})")
 
 
 @dataclass(frozen=True)

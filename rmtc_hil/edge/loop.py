@@ -80,9 +80,12 @@ class MonotonicClock:
     ABSNS needs ``clock_nanosleep`` from libc (Linux); without it, it falls back to SPIN and says so
     in :attr:`fallback`. CLOCK_MONOTONIC is the clock ``time.monotonic_ns`` reads on Linux."""
 
-    def __init__(self, pacing: Pacing = Pacing.SPIN, spin_margin_ns: int = 200_000) -> None:
+    def __init__(self, pacing: Pacing = Pacing.SPIN, spin_margin_ns: int = 200_000,
+                 spin_sleep_ns: int | None = None) -> None:
         self.pacing = pacing
         self.spin_margin_ns = int(spin_margin_ns)
+        #: SPIN: each wait sleeps at most this long, then busy-waits (None: sleeps up to the margin)
+        self.spin_sleep_ns = int(spin_sleep_ns) if spin_sleep_ns is not None else None
         self.fallback: str | None = None
         self._now = time.monotonic_ns
         self._sleep = time.sleep
@@ -102,13 +105,16 @@ class MonotonicClock:
         return self._now()
 
     def sleep_until(self, deadline_ns: int) -> int:
-        """Block until ``deadline_ns`` as the pacing says (SPIN: sleep to ``spin_margin_ns`` before it, then
-        busy-wait; SLEEP: ``time.sleep``, may wake late; ABSNS: absolute ``clock_nanosleep``, EINTR
-        retried); returns the wake-up time [ns]."""
+        """Block until ``deadline_ns`` as the pacing says (SPIN: sleep to ``spin_margin_ns`` before it, or
+        for ``spin_sleep_ns`` if that is shorter, then busy-wait; SLEEP: ``time.sleep``, may wake late;
+        ABSNS: absolute ``clock_nanosleep``, EINTR retried); returns the wake-up time [ns]."""
         now = self._now
         pacing = self.pacing
         if pacing is Pacing.SPIN:
             rem = deadline_ns - self.spin_margin_ns - now()
+            cap = self.spin_sleep_ns
+            if cap is not None and rem > cap:
+                rem = cap
             if rem > 0:
                 self._sleep(rem * 1e-9)
             t = now()
@@ -405,7 +411,8 @@ class FixedRateLoop:
         ``stats`` shares the rings with the cycle body, which records latency and peer time in them)."""
         period_ns = round(cfg.period_s * NS_PER_S)
         if clock is None:
-            clock = MonotonicClock(cfg.pacing, round(cfg.spin_margin_s * NS_PER_S))
+            clock = MonotonicClock(cfg.pacing, round(cfg.spin_margin_s * NS_PER_S),
+                                   round(cfg.spin_sleep_s * NS_PER_S) if cfg.spin_sleep_s is not None else None)
         return cls(cycle, period_ns, clock, stats=stats if stats is not None else LoopStats(cfg.stats_capacity))
 
     def stop(self, reason: str = "stop requested") -> None:
@@ -480,7 +487,11 @@ def measure_floor(seconds: float, cfg: LoopConfig, clock: Clock | None = None) -
 def describe_clock(clock: Clock) -> str:
     """One line for logs: which clock and pacing."""
     if isinstance(clock, MonotonicClock):
-        extra = f", margin {clock.spin_margin_ns / 1000:.0f} µs" if clock.pacing is Pacing.SPIN else ""
+        extra = ""
+        if clock.pacing is Pacing.SPIN:
+            extra = f", margin {clock.spin_margin_ns / 1000:.0f} µs"
+            if clock.spin_sleep_ns is not None:
+                extra += f", sleeps at most {clock.spin_sleep_ns / 1000:.0f} µs"
         fb = f" ({clock.fallback})" if clock.fallback else ""
         return f"monotonic, pacing {clock.pacing.value}{extra}{fb}"
     return type(clock).__name__
