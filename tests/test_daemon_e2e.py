@@ -315,3 +315,39 @@ def test_observer_is_fed_the_command_the_supervisor_sent(virtual_channel: str) -
     print(json.dumps({"psi_max_v": {"fed_sent": psi_fixed, "fed_own_output": psi_before},
                       "settled": {"fed_sent": fixed["moves_settled"], "fed_own_output": before["moves_settled"]},
                       "faults": {"fed_sent": fixed["faults"], "fed_own_output": before["faults"]}}))
+
+
+class _RecordingCtl:
+    """The two calls the cycle makes on a ctl server: no requests, and the snapshots handed over."""
+
+    def __init__(self) -> None:
+        self.published: list[dict[str, object]] = []
+
+    def poll(self) -> None:
+        return None
+
+    def publish(self, status: dict[str, object]) -> None:
+        self.published.append(status)
+
+
+@pytest.mark.parametrize("with_ctl", [False, True])
+def test_status_snapshot_is_built_for_ctl_only(virtual_channel: str, with_ctl: bool) -> None:
+    """Every status_every cycles with a ctl server (a new dict each time); none without one (bench, demo)."""
+    cfg = _cfg(virtual_channel, moves_m=(0.01,))
+    ctl = _RecordingCtl()
+    with build_system(cfg, clock=SimClock(), realtime=False, source="test") as system:
+        d = system.daemon
+        if with_ctl:
+            d.ctl = ctl  # type: ignore[assignment]
+        d.finish_script()
+        system.run(duration_s=5.0, handle_signals=False)
+        cycles = d.cycles
+    if not with_ctl:
+        assert d.status == {}
+        return
+    every = cfg.loop.status_every_cycles
+    assert [s["cycle"] for s in ctl.published] == list(range(0, cycles, every))
+    assert len({id(s) for s in ctl.published}) == len(ctl.published)  # never one dict mutated in place
+    last = ctl.published[-1]
+    assert last["mode"] == "enabled" and len(last["positions_m"]) == 2  # type: ignore[arg-type]
+    assert cycles - every <= last["cycle"] < cycles  # type: ignore[operator]

@@ -5,7 +5,8 @@ law, the move queue, the safety supervisor and a telemetry sink. :meth:`Daemon.c
 the 1 kHz :class:`~rmtc_hil.edge.loop.FixedRateLoop`; it never blocks beyond the bounded wait for this
 cycle's encoder frames, never logs and never allocates beyond floats (telemetry is a copy into a
 preallocated ring). Operator commands (ctl) arrive through :meth:`Daemon.submit` into a bounded
-queue drained at most one per cycle; status is a snapshot republished every ``status_every`` cycles.
+queue drained at most one per cycle; status is a snapshot republished for ctl every ``status_every``
+cycles (not built without a ctl server: bench, demo).
 
 Cycle k (t = k·T on the loop's grid) reads as read → supervise → control → write::
 
@@ -18,7 +19,7 @@ Cycle k (t = k·T on the loop's grid) reads as read → supervise → control �
     _control     the reference at t (and at t + L, t − age for a delay-aware law), the law, then the
                  supervisor's clamp (|u|, du/dt, fine ±R); the law's observers get what was clamped
     _write       drive_i.write(u_i), telemetry (the signal table's channels through a generated
-                 writer, a non-blocking copy), the status snapshot
+                 writer, a non-blocking copy), the status snapshot for ctl
 
 The law is a :class:`StageLaw`: the single stage is wrapped (:class:`SingleStageLaw`) so that the
 cycle never asks which law it has.
@@ -447,10 +448,10 @@ class Daemon:
         y1 = self.positions[0]
         y2 = self.positions[1] if self.dual else 0.0
         self._log(k, now_ns, y1, y2, out.coarse if out is not None else None, out.fine if out is not None else None)
-        if k % self.status_every == 0:
+        ctl = self.ctl
+        if ctl is not None and k % self.status_every == 0:  # only ctl reads the snapshot: none without it
             self._publish(k)
-            if self.ctl is not None:
-                self.ctl.publish(self.status)
+            ctl.publish(self.status)
         if self.controlled_stop and self.moves.done and not self.commands and not self.script:
             self.stop_requested = True
             if self.on_stop is not None:
