@@ -221,7 +221,7 @@ class Daemon:
         self.reference_offsets_s: tuple[float, float] = self.law.reference_offsets_s
         self.u = [0.0] * self.n_axes
         self.positions = [0.0] * self.n_axes
-        self._seq = [d.sequence for d in self.drives]  #: updated in place by _supervise
+        self._seq = group.sequences()  #: updated in place by _supervise
         self._all_fresh = group.all_fresh(self._seq)  #: receive_until's done: every drive past _seq
         self._rx_latest_ns = 0  #: this cycle's newest fresh encoder frame (latency: frame in → torque out)
         self._out: StageCommand | None = None  #: this cycle's law output (None: the law did not step)
