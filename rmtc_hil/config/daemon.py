@@ -63,10 +63,10 @@ class LoopConfig:
     reference_time: ReferenceTime = ReferenceTime.WALL
 
     def _validate(self) -> None:
-        if self.spin_margin_s >= self.period_s:
-            raise ValueError(f"spin_margin_s: got {self.spin_margin_s}, expected a value < period_s ({self.period_s})")
-        if self.spin_sleep_s is not None and self.spin_sleep_s >= self.period_s:
-            raise ValueError(f"spin_sleep_s: got {self.spin_sleep_s}, expected a value < period_s ({self.period_s})")
+        for key in ("spin_margin_s", "spin_sleep_s"):  # each a part of one period
+            value = getattr(self, key)
+            if value is not None and value >= self.period_s:
+                raise ValueError(f"{key}: got {value}, expected a value < period_s ({self.period_s})")
 
 
 @dataclass(frozen=True)
