@@ -435,7 +435,10 @@ class Daemon:
         if lead or obs:  # a delay-aware law: the reference where its command acts and where it measured
             yl, vl, _ = moves.reference(t_s + lead)
             yln, vln, _ = moves.reference(t_s + lead + self.period_s)
-            yo, vo, _ = moves.reference(max(t_s + obs, 0.0))
+            if obs:  # a drive that samples its encoder before the cycle starts
+                yo, vo, _ = moves.reference(max(t_s + obs, 0.0))
+            else:  # sampled at t: the reference there is the one just evaluated
+                yo, vo = yd, vd
             self.ref.set_shifted(yl, vl, yln, vln, yo, vo)
 
     def _write(self, k: int, now_ns: int) -> None:
