@@ -14,7 +14,7 @@ import pytest
 
 from rmtc_hil.config.daemon import LoopConfig, Pacing, RtConfig
 from rmtc_hil.config.loader import build
-from rmtc_hil.core.stats import histogram_ns, summarize_ns
+from rmtc_hil.core.stats import histogram_ns, speed_windows, summarize_ns
 from rmtc_hil.edge.loop import (
     FixedRateLoop,
     LoopStats,
@@ -174,6 +174,55 @@ def test_stats_helpers() -> None:
     s = summarize_ns([1000, 2000, 3000], "x")
     assert s["x_p50_s"] == pytest.approx(2e-6) and s["x_max_s"] == pytest.approx(3e-6)
     assert histogram_ns([1000, 2000, 3000, 10_000], [0, 2.5e-6, 5e-6]) == [2, 1]
+
+
+def test_speed_windows_tell_a_slow_host_from_slow_work() -> None:
+    w = 100
+    ref = np.full(5 * w, 100.0)
+    ref[2 * w:3 * w] = 200.0  # a spell: the fixed reference workload ran twice as slow
+    ref[3 * w:4 * w] = 149.0  # 1.49× the fastest window: not slow
+    work = np.full(5 * w, 50.0)
+    work[2 * w:3 * w] = 500.0  # the work, slow in the spell only
+    work[:3] = 80.0  # and a tail of its own outside it
+    tail = np.full(50, 1e6)  # a trailing partial window is left out
+    out = speed_windows(np.concatenate([work, tail]), np.concatenate([ref, tail]), w)
+    assert out["windows"] == 5 and out["slow_windows"] == 1
+    assert out["reference_p50_fastest_s"] == pytest.approx(100e-9)
+    assert out["reference_p50_slowest_s"] == pytest.approx(200e-9)
+    steady = np.concatenate([work[:2 * w], work[3 * w:]])
+    assert out["work_p50_steady_s"] == pytest.approx(50e-9)
+    assert out["work_p99_steady_s"] == pytest.approx(np.percentile(steady, 99) * 1e-9)
+    assert out["work_p99_steady_s"] < 100e-9  # the spell's 500 ns stay out; the whole run's p99 is 500
+    assert speed_windows(work, ref, w, slow_factor=2.5)["slow_windows"] == 0
+    assert speed_windows(work, ref, w, slow_factor=1.4)["slow_windows"] == 2
+
+
+def test_speed_windows_edges() -> None:
+    short = speed_windows([1, 2, 3], [1, 1, 1], 10)  # no whole window
+    assert short["windows"] == 0 and short["slow_windows"] == 0 and short["work_p99_steady_s"] is None
+    idle = speed_windows([5] * 4, [0, 0, 7, 7], 2)  # no reference in the fastest window: nothing judged
+    assert idle["slow_windows"] == 0 and idle["work_p50_steady_s"] == pytest.approx(5e-9)
+    for bad in ({"window": 0}, {"window": 1.5}, {"window": 2, "slow_factor": 1.0},
+                {"window": 2, "slow_factor": float("nan")}):
+        with pytest.raises(ValueError):
+            speed_windows([1, 2], [1, 2], **bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="shapes"):
+        speed_windows([1, 2], [1, 2, 3], 1)
+
+
+def test_loop_stats_speed_windows_in_cycle_order_after_the_ring_wraps() -> None:
+    st = LoopStats(capacity=4)
+    assert st.speed_windows(2) is None  # no peer: nothing to tell the speed by
+    for c in range(5):  # the ring keeps cycles 1..4, stored as [4, 1, 2, 3]
+        st.begin_cycle(0, 0)
+        st.record_peer(300 if c in (1, 2) else 100)
+        st.record(0, 1000 + 10 * c + (300 if c in (1, 2) else 100), 0)  # daemon share 1000 + 10·c
+    out = st.speed_windows(2)
+    assert out is not None
+    # in cycle order the windows are {1, 2} (slow) and {3, 4}; in ring order they would be {4, 1}, {2, 3}
+    assert out["windows"] == 2 and out["slow_windows"] == 1
+    assert out["peer_p50_fastest_window_s"] == pytest.approx(100e-9)
+    assert out["daemon_compute_p50_outside_slow_s"] == pytest.approx(1035e-9)
 
 
 def test_monotonic_clock_modes_wait_until_deadline() -> None:

@@ -3,9 +3,12 @@
 Runs the daemon (dual stage, the demo config by default) for ``--seconds`` of random moves at 1 kHz
 on the virtual bus, with the configured pacing and real-time settings, and reports lateness,
 overruns, compute time (read → compute → write), encoder-frame → torque-frame latency, bus load and
-CPU use. ``--floor`` also measures this machine's floor in the same invocation, right after: the
-daemon's own loop (:func:`rmtc_hil.edge.loop.measure_floor`, same period, pacing and real-time
-settings, in the same thread) with an empty body, and reports both side by side with the ratios.
+CPU use. ``host_speed`` tells a slow host from slow code: the run in 1 s windows, a window slow when
+the emulator (the same work every cycle) ran more than 1.5× slower there than in its fastest one, and
+the daemon side's compute outside the slow windows beside the whole run's. ``--floor`` also
+measures this machine's floor in the same invocation, right after: the daemon's own loop
+(:func:`rmtc_hil.edge.loop.measure_floor`, same period, pacing and real-time settings, in the same
+thread) with an empty body, and reports both side by side with the ratios.
 On a terminal, a progress bar of the seconds elapsed (updated by a helper thread off the loop's CPU).
 """
 
@@ -27,12 +30,15 @@ from rmtc_hil.app.output import print_json
 from rmtc_hil.config.drives import DriveProtocol
 from rmtc_hil.config.system import load_system, packaged_config
 from rmtc_hil.core.protocol.busload import Stuffing, bus_load, cia402_cycle_frames, odrive_cycle_frames
+from rmtc_hil.core.stats import SLOW_WINDOW_FACTOR
 from rmtc_hil.edge.loop import measure_floor
 from rmtc_hil.edge.telemetry import RecordingTarget, standard_channels
 from rmtc_hil.edge.telemetry.process_sink import ProcessRerunSink
 from rmtc_hil.errors import UsageError
 
 log = logging.getLogger(__name__)
+
+_SPEED_WINDOW_S = 1.0  #: the windows ``host_speed`` cuts the run into
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         elapsed = time.perf_counter() - t0
         cpu = time.process_time() - c0
         timing = system.loop.stats.summary()
+        speed = system.loop.stats.speed_windows(max(1, round(_SPEED_WINDOW_S / cfg.loop.period_s)))
         tstats = system.group.transport.stats
         summary = d.summary()
         rt = system.rt_report.to_dict() if system.rt_report is not None else None
@@ -90,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         "daemon_compute_max_s": timing.get("daemon_compute_max_s"),
         "emulator_compute_p50_s": timing.get("peer_p50_s"),
         "emulator_compute_p99_s": timing.get("peer_p99_s"),
+        "host_speed": _host_speed(speed),
         "latency_p99_s": timing.get("latency_p99_s"),
         "latency_p50_s": timing.get("latency_p50_s"),
         "bus_load": bus_load(frames, rate, cfg.drives.bus.bitrate, Stuffing.NONE),
@@ -132,8 +140,34 @@ def run(args: argparse.Namespace) -> int:
             + "/".join(f"{1e6 * (out[k] or 0):.0f}" for k in
                        ("lateness_p50_s", "lateness_p99_s", "lateness_p999_s", "lateness_max_s"))
             + f" µs, compute p99 {1e6 * (out['compute_p99_s'] or 0):.0f} µs, CPU {out['cpu_fraction']:.2f}"
+            + _speed_text(out["host_speed"])
         )
     return 0 if summary["faults"] == 0 else 1
+
+
+def _host_speed(speed: dict[str, float | int | None] | None) -> dict[str, Any] | None:
+    """The run in 1 s windows, the emulator's time per cycle as the host's speed (its work is the same
+    every cycle): how many windows ran slow (a shared host's spells), and the daemon side's compute
+    outside them. None without an in-process emulator."""
+    if speed is None:
+        return None
+    return {
+        "window_s": _SPEED_WINDOW_S,
+        "slow_factor": SLOW_WINDOW_FACTOR,
+        "windows": speed["windows"],
+        "slow_windows": speed["slow_windows"],
+        "emulator_p50_fastest_window_s": speed["peer_p50_fastest_window_s"],
+        "emulator_p50_slowest_window_s": speed["peer_p50_slowest_window_s"],
+        "daemon_compute_p50_outside_slow_s": speed["daemon_compute_p50_outside_slow_s"],
+        "daemon_compute_p99_outside_slow_s": speed["daemon_compute_p99_outside_slow_s"],
+    }
+
+
+def _speed_text(hs: dict[str, Any] | None) -> str:
+    if hs is None or not hs["windows"]:
+        return ""
+    return (f"; host slow in {hs['slow_windows']} of {hs['windows']} s (daemon side p99 "
+            f"{1e6 * hs['daemon_compute_p99_outside_slow_s']:.0f} µs outside them)")
 
 
 def _loop_cpus(rt: Any) -> tuple[int, ...] | None:

@@ -45,7 +45,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from rmtc_hil.config.daemon import LoopConfig, Pacing
-from rmtc_hil.core.stats import summarize_ns
+from rmtc_hil.core.stats import speed_windows, summarize_ns
 
 NS_PER_S = 1_000_000_000
 
@@ -332,6 +332,30 @@ class LoopStats:
 
     def _recent(self, ring: array.array[int], n: int) -> np.ndarray:
         return np.frombuffer(ring, dtype=np.int64, count=min(n, self.capacity)).copy()
+
+    def _in_order(self, ring: array.array[int]) -> np.ndarray:
+        """The last ``capacity`` cycles of a per-cycle ring, oldest first."""
+        a = self._recent(ring, self.cycles)
+        return np.roll(a, -(self.cycles % self.capacity)) if self.cycles > self.capacity else a
+
+    def speed_windows(self, window_cycles: int) -> dict[str, float | int | None] | None:
+        """The daemon's own compute time (the cycle minus the in-process peer's) with the host's speed
+        told apart: :func:`rmtc_hil.core.stats.speed_windows` over windows of ``window_cycles``, the
+        peer's time as the reference workload. Keys: ``windows``, ``slow_windows``,
+        ``peer_p50_fastest_window_s``, ``peer_p50_slowest_window_s``,
+        ``daemon_compute_p50_outside_slow_s``, ``daemon_compute_p99_outside_slow_s``. None when no
+        peer ran in the cycles (nothing to tell the speed by). Not for the loop thread."""
+        peer = self._in_order(self.peer_ns)
+        if not peer.any():
+            return None
+        w = speed_windows(self._in_order(self.compute_ns) - peer, peer, window_cycles)
+        return {
+            "windows": w["windows"], "slow_windows": w["slow_windows"],
+            "peer_p50_fastest_window_s": w["reference_p50_fastest_s"],
+            "peer_p50_slowest_window_s": w["reference_p50_slowest_s"],
+            "daemon_compute_p50_outside_slow_s": w["work_p50_steady_s"],
+            "daemon_compute_p99_outside_slow_s": w["work_p99_steady_s"],
+        }
 
     def summary(self) -> dict[str, float | int | None]:
         """Counters plus lateness/compute/latency p50/p99/p99.9/max [s] over the rings (not for the loop thread).
