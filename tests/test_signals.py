@@ -198,3 +198,36 @@ def test_a_start_up_signal_whose_exception_is_swallowed_still_stops_before_the_l
         leave()
     finally:
         restore()
+
+
+def test_a_swallowed_start_up_stop_prints_no_traceback_and_other_exceptions_still_do(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The exception Python swallows in a finalizer would be printed as "Exception ignored in" with a
+    traceback (seen on a start-up SIGHUP during an import); the stop itself is reported when it is
+    raised again before the loop, so the router's hook passes over it, and only over it."""
+    from rmtc_hil.edge import signals as sg
+    from rmtc_hil.errors import StopRequested
+
+    class Finalizer:
+        def __init__(self, exc: BaseException) -> None:
+            self.exc = exc
+
+        def __del__(self) -> None:
+            raise self.exc
+
+    seen: list[BaseException | None] = []
+    before = sys.unraisablehook
+    sys.unraisablehook = lambda u: seen.append(u.exc_value)
+    try:
+        restore = sg.install_stop_signals()
+        try:
+            Finalizer(StopRequested("SIGHUP", signal.SIGHUP))  # dropped at once: __del__ raises
+            assert seen == [] and capsys.readouterr().err == ""
+            Finalizer(ValueError("a real bug"))
+            assert len(seen) == 1 and isinstance(seen[0], ValueError)
+        finally:
+            restore()
+        Finalizer(StopRequested("SIGHUP", signal.SIGHUP))  # the previous hook is back: it sees the stop
+        assert len(seen) == 2 and isinstance(seen[1], StopRequested)
+    finally:
+        sys.unraisablehook = before

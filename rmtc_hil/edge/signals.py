@@ -6,9 +6,11 @@ every drive. Standard library only: the CLI installs this on its first line, bef
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from types import FrameType
+from typing import Any
 
 from rmtc_hil.errors import StopRequested
 
@@ -30,7 +32,9 @@ class _SignalRouter:
     Python can swallow an exception raised from a signal handler: when the handler runs inside a
     finalizer (a garbage collection during an import, say), the exception is "ignored" and start-up
     goes on. So the first signal is also remembered (:attr:`pending`), and :func:`stop_on_signals`
-    raises it before the loop starts: a stop signal is never lost."""
+    raises it before the loop starts: a stop signal is never lost. Python would also print that
+    swallowed exception with its traceback, so while the router is installed ``sys.unraisablehook``
+    passes over a :class:`StopRequested` (and hands every other exception to the previous hook)."""
 
     def __init__(self) -> None:
         self.installed = False
@@ -65,13 +69,29 @@ class _SignalRouter:
 _ROUTER = _SignalRouter()
 
 
+def _quiet_stop_hook(previous: Callable[[Any], object]) -> Callable[[Any], None]:
+    """An unraisable hook that passes over StopRequested: a start-up signal whose exception Python
+    swallowed in a finalizer is in :attr:`_SignalRouter.pending`, raised again before the loop, and
+    reported then; its traceback here would only say the same thing."""
+
+    def hook(unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, StopRequested):
+            return
+        previous(unraisable)
+
+    return hook
+
+
 def install_stop_signals() -> Callable[[], None]:
-    """Route :data:`STOP_SIGNALS` through the process-wide router (main thread). Returns a function
-    that puts the previous handlers back (the CLI calls it when ``main`` returns, so an in-process
-    caller such as a test keeps its own handlers)."""
+    """Route :data:`STOP_SIGNALS` through the process-wide router (main thread), with the quiet
+    unraisable hook (see :class:`_SignalRouter`). Returns a function that puts the previous handlers
+    and hook back (the CLI calls it when ``main`` returns, so an in-process caller such as a test
+    keeps its own)."""
     if threading.current_thread() is not threading.main_thread():
         raise RuntimeError("install_stop_signals must be called from the main thread")
     old = {s: signal.signal(s, _ROUTER.handler) for s in STOP_SIGNALS}
+    old_hook = sys.unraisablehook
+    sys.unraisablehook = _quiet_stop_hook(old_hook)
     was_installed = _ROUTER.installed
     _ROUTER.installed = True
     _ROUTER.closing = False
@@ -80,6 +100,7 @@ def install_stop_signals() -> Callable[[], None]:
     def restore() -> None:
         for s, h in old.items():
             signal.signal(s, h)
+        sys.unraisablehook = old_hook
         _ROUTER.installed = was_installed
         _ROUTER.on_first = _ROUTER.on_second = None
 
