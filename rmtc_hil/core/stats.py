@@ -49,8 +49,8 @@ def speed_windows(work_ns: npt.ArrayLike, reference_ns: npt.ArrayLike, window: i
     reference is a fixed workload run beside the work every sample (the in-process emulator: the
     same plant steps and frames every cycle), so its median tracks the host's speed, not the work's.
     The samples are cut into windows of ``window`` (a trailing partial window is left out); a window
-    is *slow* when its reference median exceeds ``slow_factor`` times the fastest window's (none is
-    when the fastest window's median is 0).
+    is *slow* when its reference median exceeds ``slow_factor`` times the fastest window's (no window
+    is slow when the fastest window's median is 0).
 
     Keys: ``windows``, ``slow_windows``, ``reference_p50_fastest_s`` and
     ``reference_p50_slowest_s`` (the fastest and slowest window's reference median), and

@@ -70,9 +70,9 @@ _ROUTER = _SignalRouter()
 
 
 def _quiet_stop_hook(previous: Callable[[Any], object]) -> Callable[[Any], None]:
-    """An unraisable hook that passes over StopRequested: a start-up signal whose exception Python
-    swallowed in a finalizer is in :attr:`_SignalRouter.pending`, raised again before the loop, and
-    reported then; its traceback here would only say the same thing."""
+    """An unraisable hook that passes over StopRequested. At start-up the swallowed stop is in
+    :attr:`_SignalRouter.pending`, raised again before the loop and reported then; while closing,
+    every further signal raises again. Its traceback here would only say the same thing."""
 
     def hook(unraisable: Any) -> None:
         if isinstance(unraisable.exc_value, StopRequested):
