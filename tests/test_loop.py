@@ -221,8 +221,8 @@ def test_loop_stats_speed_windows_in_cycle_order_after_the_ring_wraps() -> None:
     assert out is not None
     # in cycle order the windows are {1, 2} (slow) and {3, 4}; in ring order they would be {4, 1}, {2, 3}
     assert out["windows"] == 2 and out["slow_windows"] == 1
-    assert out["peer_p50_fastest_window_s"] == pytest.approx(100e-9)
-    assert out["daemon_compute_p50_outside_slow_s"] == pytest.approx(1035e-9)
+    assert out["reference_p50_fastest_s"] == pytest.approx(100e-9)  # the peer's
+    assert out["work_p50_steady_s"] == pytest.approx(1035e-9)  # the daemon's share, outside the slow window
 
 
 def test_monotonic_clock_modes_wait_until_deadline() -> None:

@@ -156,10 +156,10 @@ def _host_speed(speed: dict[str, float | int | None] | None) -> dict[str, Any] |
         "slow_factor": SLOW_WINDOW_FACTOR,
         "windows": speed["windows"],
         "slow_windows": speed["slow_windows"],
-        "emulator_p50_fastest_window_s": speed["peer_p50_fastest_window_s"],
-        "emulator_p50_slowest_window_s": speed["peer_p50_slowest_window_s"],
-        "daemon_compute_p50_outside_slow_s": speed["daemon_compute_p50_outside_slow_s"],
-        "daemon_compute_p99_outside_slow_s": speed["daemon_compute_p99_outside_slow_s"],
+        "emulator_p50_fastest_window_s": speed["reference_p50_fastest_s"],
+        "emulator_p50_slowest_window_s": speed["reference_p50_slowest_s"],
+        "daemon_compute_p50_outside_slow_s": speed["work_p50_steady_s"],
+        "daemon_compute_p99_outside_slow_s": speed["work_p99_steady_s"],
     }
 
 

@@ -339,23 +339,14 @@ class LoopStats:
         return np.roll(a, -(self.cycles % self.capacity)) if self.cycles > self.capacity else a
 
     def speed_windows(self, window_cycles: int) -> dict[str, float | int | None] | None:
-        """The daemon's own compute time (the cycle minus the in-process peer's) with the host's speed
-        told apart: :func:`rmtc_hil.core.stats.speed_windows` over windows of ``window_cycles``, the
-        peer's time as the reference workload. Keys: ``windows``, ``slow_windows``,
-        ``peer_p50_fastest_window_s``, ``peer_p50_slowest_window_s``,
-        ``daemon_compute_p50_outside_slow_s``, ``daemon_compute_p99_outside_slow_s``. None when no
-        peer ran in the cycles (nothing to tell the speed by). Not for the loop thread."""
+        """:func:`rmtc_hil.core.stats.speed_windows` over windows of ``window_cycles``, in cycle order:
+        the work is the daemon's own compute time (the cycle minus the in-process peer's), the
+        reference workload the peer's time. None when no peer ran in the cycles (nothing to tell
+        the host's speed by). Not for the loop thread."""
         peer = self._in_order(self.peer_ns)
         if not peer.any():
             return None
-        w = speed_windows(self._in_order(self.compute_ns) - peer, peer, window_cycles)
-        return {
-            "windows": w["windows"], "slow_windows": w["slow_windows"],
-            "peer_p50_fastest_window_s": w["reference_p50_fastest_s"],
-            "peer_p50_slowest_window_s": w["reference_p50_slowest_s"],
-            "daemon_compute_p50_outside_slow_s": w["work_p50_steady_s"],
-            "daemon_compute_p99_outside_slow_s": w["work_p99_steady_s"],
-        }
+        return speed_windows(self._in_order(self.compute_ns) - peer, peer, window_cycles)
 
     def summary(self) -> dict[str, float | int | None]:
         """Counters plus lateness/compute/latency p50/p99/p99.9/max [s] over the rings (not for the loop thread).
